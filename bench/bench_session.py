@@ -197,10 +197,16 @@ def real_time_latency_s(minutes: float, out: Path) -> tuple[list[float], list[fl
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--minutes", type=float, default=10.0, help="session length (10)")
+    parser.add_argument(
+        "--controllers", default="pid,mmpc", help="comma-separated controllers (pid,mmpc)"
+    )
+    parser.add_argument(
+        "--no-latency", action="store_true", help="skip the real-time latency measurement"
+    )
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-session-") as tmp:
         out = Path(tmp)
-        for controller in ("pid", "mmpc"):
+        for controller in args.controllers.split(","):
             bus, bus_cpu = session_speed(controller, args.minutes, out)
             base, base_cpu = in_process_speed(controller, args.minutes)
             print(
@@ -213,6 +219,8 @@ def main() -> None:
                 f"      CPU per simulated s: session {total * 1e3:.3f} ms ({parts}); in-process "
                 f"{base_cpu * 1e3:.3f} ms; ratio {total / base_cpu:.2f}"
             )
+        if args.no_latency:
+            return
         from_heartbeat, from_clock = real_time_latency_s(min(args.minutes, 1.0), out)
         for name, latencies in (
             ("monitor heartbeat", from_heartbeat),

@@ -36,6 +36,7 @@ from urllib.parse import urlparse
 import can
 from can.util import load_config, load_environment_config, load_file_config
 from can_remote.client import RemoteBus
+from can_remote.websocket import BINARY as _WS_BINARY
 from can_remote.websocket import WebsocketClosed
 
 from bridge.hub import (
@@ -44,9 +45,13 @@ from bridge.hub import (
     Hub,
     HubStartError,
     NonLoopbackHostError,
+    binary_payload,
     buffer_websocket,
     hub_url,
     is_accepting,
+    is_binary_message,
+    masked_frame,
+    message_from_binary,
     require_loopback,
     sending_together,
 )
@@ -272,15 +277,34 @@ class HubBus(RemoteBus):  # type: ignore[misc]
             raise can.CanOperationError(f"hub {self.channel}: connection lost ({exc})") from exc
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        websocket = self.remote_protocol._ws
         try:
-            event = self.remote_protocol.recv(timeout)
+            if not websocket.wait(timeout):
+                return None, False
+            frame = websocket.read_frame()
+            if is_binary_message(*frame):  # a CAN message: decoded here, in one step
+                return message_from_binary(frame[1]), False
+            self._buffered.unread_frame(frame)  # anything else: python-can-remote's way
+            event = self.remote_protocol.recv(0.0)
         except (WebsocketClosed, OSError) as exc:
             raise can.CanOperationError(f"hub {self.channel}: connection lost ({exc})") from exc
         return (event if isinstance(event, can.Message) else None), False
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Send ``msg`` (the bytes python-can-remote's ``send`` writes, made in one step)."""
+        if not self.remote_protocol._use_binary:  # a hub that offered only can.json.v1
+            try:
+                super().send(msg, timeout)
+            except OSError as exc:
+                raise can.CanOperationError(f"hub {self.channel}: connection lost ({exc})") from exc
+            return
+        websocket = self.remote_protocol._ws
+        frame = masked_frame(_WS_BINARY, binary_payload(msg))
         try:
-            super().send(msg, timeout)
+            with websocket._send_lock:
+                if websocket.closed:
+                    raise OSError(errno.ENOTCONN, "the WebSocket is closed")
+                self._buffered.sendall(frame)
         except OSError as exc:
             raise can.CanOperationError(f"hub {self.channel}: connection lost ({exc})") from exc
 

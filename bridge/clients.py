@@ -11,12 +11,14 @@ Two layers:
   :meth:`DeviceClients.tick_inputs` for :class:`controllers.supervisor.ControllerCore`.
 * :class:`ControllerLink` attaches node 0x01 to the bus through a
   :class:`bridge.node.Endpoint` (E2E counters and receivers, dispatch that survives bad frames,
-  heartbeat watches): the endpoint's receive thread puts every delivered frame in a queue that
-  the owner drains in arrival order (:meth:`ControllerLink.get`), so a lockstep tick is handled
-  in one thread, deterministically, while blocking canopen SDO transfers
-  (:meth:`ControllerLink.sdo_read`, a ``canopen.RemoteNode`` with our EDS per device) are fed by
-  the receive thread. It sends PUMP_CMD (E2E-stamped by the endpoint), EMCY, NMT, the
-  controller heartbeat and SIM_ACK.
+  heartbeat watches): every delivered frame goes to a queue that the owner drains in arrival
+  order (:meth:`ControllerLink.get`), so a lockstep tick is handled in one thread,
+  deterministically. The owner's thread receives in :meth:`ControllerLink.get` itself (no
+  hand-off between threads per frame, which is most of a fast lockstep tick's cost), except while
+  blocking canopen SDO transfers run (:meth:`ControllerLink.sdo_read`, a ``canopen.RemoteNode``
+  with our EDS per device; :meth:`ControllerLink.receiving` for several): then the endpoint's
+  receive thread feeds them and the queue. It sends PUMP_CMD (E2E-stamped by the endpoint),
+  EMCY, NMT, the controller heartbeat and SIM_ACK.
 
 KEEPALIVE at least every 1 s: the controller sends one PUMP_CMD per pump per tick
 (:mod:`controllers.supervisor`), and a tick lasts 1 s of simulation time, i.e. at most 1 s of
@@ -25,11 +27,12 @@ wall time in real-time mode with a speed factor >= 1 and less in lockstep.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import queue
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from typing import Final
 
 import can
@@ -229,7 +232,6 @@ class ControllerLink:
             self.endpoint.network.add_node(remote)
             self.endpoint.forward_to_canopen(sdo_tx_cob_id(node))
             self.nodes[node] = remote
-        self.endpoint.start_receive_thread()
         self._closed = False
 
     # ------------------------------------------------------------------ receiving
@@ -237,11 +239,17 @@ class ControllerLink:
     def get(self, timeout_s: float) -> Received | None:
         """The next delivered frame, in arrival order, or None after ``timeout_s``.
 
-        Raises ``can.CanOperationError`` once the receive thread has stopped on a bus failure
-        and the queue is empty.
+        Raises ``can.CanOperationError`` on a bus failure (here, or in the receive thread of
+        :meth:`receiving` once the queue is empty).
         """
+        if not self.endpoint.receiving:
+            try:
+                return self._queue.get_nowait()
+            except queue.Empty:
+                pass
+            self.endpoint.poll(timeout_s)  # the handlers fill the queue
         try:
-            return self._queue.get(timeout=timeout_s)
+            return self._queue.get(timeout=timeout_s if self.endpoint.receiving else 0.0)
         except queue.Empty:
             error = self.endpoint.receive_error
             if error is not None:
@@ -293,6 +301,20 @@ class ControllerLink:
 
     # ------------------------------------------------------------------ SDO
 
+    @contextlib.contextmanager
+    def receiving(self) -> Iterator[None]:
+        """A block during which the endpoint's receive thread handles the bus (delivered frames
+        still go to :meth:`get`'s queue), as blocking canopen SDO transfers need. Nested blocks
+        share the thread of the outermost."""
+        if self.endpoint.receiving:
+            yield
+            return
+        self.endpoint.start_receive_thread()
+        try:
+            yield
+        finally:
+            self.endpoint.stop_receive_thread()
+
     def sdo_read(self, node_id: int, index: int, subindex: int = 0) -> int:
         """Upload an integer object of device ``node_id`` over SDO (canopen ``RemoteNode``).
 
@@ -309,7 +331,8 @@ class ControllerLink:
         except KeyError:
             raise SdoReadError(f"{where}: not in the device's EDS") from None
         try:
-            value = variable.raw  # type: ignore[union-attr]
+            with self.receiving():
+                value = variable.raw  # type: ignore[union-attr]
         except canopen.SdoAbortedError as exc:
             raise SdoReadError(f"{where}: SDO abort ({exc})") from exc
         except canopen.SdoCommunicationError as exc:

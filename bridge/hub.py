@@ -59,9 +59,18 @@ from urllib.parse import urlparse
 import can
 import can_remote
 from can.interfaces import virtual
-from can_remote.protocol import RemoteProtocolBase
+from can_remote.protocol import (
+    BINARY_MESSAGE_TYPE,
+    IS_BRS,
+    IS_ERROR_FRAME,
+    IS_ESI,
+    IS_EXTENDED_ID,
+    IS_FD,
+    IS_REMOTE_FRAME,
+)
 from can_remote.server import RemoteServer
-from can_remote.websocket import WebSocket
+from can_remote.websocket import BINARY as _WS_BINARY
+from can_remote.websocket import WebsocketClosed
 
 logger = logging.getLogger(__name__)
 
@@ -205,6 +214,7 @@ class BufferedSocket:
         self._writer = writer
         self._rx = b""
         self._rx_pos = 0
+        self._unread: tuple[int, bytearray] | None = None
         self._tx = bytearray()
         self._sending = False  # the writer thread is sending bytes it took from _tx
         self._error: OSError | None = None
@@ -219,8 +229,47 @@ class BufferedSocket:
     # ---------------------------------------------------------------- reading (one thread)
 
     def has_data(self) -> bool:
-        """Whether received bytes wait in the buffer."""
-        return self._rx_pos < len(self._rx)
+        """Whether received bytes (or a frame put back by :meth:`unread_frame`) wait."""
+        return self._rx_pos < len(self._rx) or self._unread is not None
+
+    def read_frame(self, read_exactly: Any) -> tuple[int, bytearray]:
+        """The next WebSocket frame as ``(opcode, unmasked payload)``, what python-can-remote's
+        ``WebSocket.read_frame`` returns: cut from the buffer at once when it holds the whole
+        frame (short frames, the only ones CAN traffic makes), else read with
+        ``read_exactly(n)`` (python-can-remote's exact reads, which block until n bytes)."""
+        if self._unread is not None:
+            frame, self._unread = self._unread, None
+            return frame
+        if self._rx_pos >= len(self._rx):  # one system call takes what the kernel has
+            data = self._sock.recv(_RECV_SIZE)
+            if not data:
+                raise WebsocketClosed(1006, "Socket closed unexpectedly")
+            self._rx, self._rx_pos = data, 0
+        rx, pos = self._rx, self._rx_pos
+        if len(rx) - pos >= 2:
+            b1, b2 = rx[pos], rx[pos + 1]
+            length = b2 & 0x7F
+            if length < 126:
+                start = pos + (6 if b2 & 0x80 else 2)
+                end = start + length
+                if end <= len(rx):
+                    self._rx_pos = end
+                    if b2 & 0x80:
+                        return b1 & 0xF, unmask(rx[start:end], rx[pos + 2 : start])
+                    return b1 & 0xF, bytearray(rx[start:end])
+        b1, b2 = read_exactly(2)
+        length = b2 & 0x7F
+        if length == 126:
+            (length,) = struct.unpack(">H", read_exactly(2))
+        elif length == 127:
+            (length,) = struct.unpack(">Q", read_exactly(8))
+        key = read_exactly(4) if b2 & 0x80 else None
+        data = read_exactly(length)
+        return b1 & 0xF, (data if key is None else unmask(data, key))
+
+    def unread_frame(self, frame: tuple[int, bytearray]) -> None:
+        """Put ``frame`` back: the next :meth:`read_frame` returns it."""
+        self._unread = frame
 
     def recv_into(self, buffer: Any, nbytes: int = 0) -> int:
         if self._rx_pos >= len(self._rx):
@@ -367,34 +416,101 @@ def buffer_websocket(websocket: Any, writer: bool = False) -> BufferedSocket:
         return bool(wait(timeout))
 
     websocket.wait = buffered_wait
+    read_exactly = websocket._read_exactly
+    websocket.read_frame = lambda: sock.read_frame(read_exactly)
     if websocket.mask:
         websocket.send_frame = _masked_sender(websocket)
     return sock
 
 
+def unmask(data: bytes | bytearray, key: bytes | bytearray) -> bytearray:
+    """``data`` XOR the repeated 4-byte masking ``key`` (RFC 6455 section 5.3; the operation
+    both masks and unmasks), in one integer XOR."""
+    n = len(data)
+    stream = (bytes(key) * (n // 4 + 1))[:n]
+    return bytearray(
+        (int.from_bytes(data, "big") ^ int.from_bytes(stream, "big")).to_bytes(n, "big")
+    )
+
+
+def masked_frame(opcode: int, data: bytes | bytearray) -> bytearray:
+    """A final client WebSocket frame (masked, RFC 6455 section 5.2): the bytes
+    python-can-remote's client writes, with the masking key drawn as it draws it."""
+    length = len(data)
+    frame = bytearray((opcode | 0x80, 0x80))
+    if length <= 125:
+        frame[1] |= length
+    elif length <= 0xFFFF:
+        frame[1] |= 126
+        frame += struct.pack(">H", length)
+    else:
+        frame[1] |= 127
+        frame += struct.pack(">Q", length)
+    key = bytes([random.getrandbits(8) for _ in range(4)])
+    frame += key
+    if length:
+        frame += unmask(data, key)
+    return frame
+
+
+#: python-can-remote's binary CAN message: type byte, then timestamp (s), identifier, DLC, flags
+_BINARY_MSG = struct.Struct(">BdIBB")
+#: bytes before the data of a binary CAN message
+BINARY_HEADER_SIZE = _BINARY_MSG.size
+_TIMESTAMP = struct.Struct(">d")
+
+
+def binary_payload(msg: can.Message) -> bytearray:
+    """``msg`` as python-can-remote's binary protocol carries it (``send_msg`` of
+    ``can_remote.protocol``): the WebSocket payload."""
+    flags = (
+        (IS_EXTENDED_ID if msg.is_extended_id else 0)
+        | (IS_REMOTE_FRAME if msg.is_remote_frame else 0)
+        | (IS_ERROR_FRAME if msg.is_error_frame else 0)
+        | (IS_FD if msg.is_fd else 0)
+        | (IS_BRS if msg.bitrate_switch else 0)
+        | (IS_ESI if msg.error_state_indicator else 0)
+    )
+    payload = bytearray(
+        _BINARY_MSG.pack(BINARY_MESSAGE_TYPE, msg.timestamp, msg.arbitration_id, msg.dlc, flags)
+    )
+    payload += msg.data
+    return payload
+
+
+def is_binary_message(opcode: int, payload: bytearray) -> bool:
+    """Whether a WebSocket frame is a binary CAN message of python-can-remote."""
+    return (
+        opcode == _WS_BINARY
+        and len(payload) >= BINARY_HEADER_SIZE
+        and payload[0] == BINARY_MESSAGE_TYPE
+    )
+
+
+def message_from_binary(payload: bytearray) -> can.Message:
+    """The ``can.Message`` of a binary CAN message (as python-can-remote decodes it)."""
+    _, timestamp, arbitration_id, dlc, flags = _BINARY_MSG.unpack_from(payload)
+    return can.Message(
+        timestamp=timestamp,
+        arbitration_id=arbitration_id,
+        dlc=dlc,
+        is_extended_id=bool(flags & IS_EXTENDED_ID),
+        is_remote_frame=bool(flags & IS_REMOTE_FRAME),
+        is_error_frame=bool(flags & IS_ERROR_FRAME),
+        is_fd=bool(flags & IS_FD),
+        bitrate_switch=bool(flags & IS_BRS),
+        error_state_indicator=bool(flags & IS_ESI),
+        data=payload[BINARY_HEADER_SIZE:],
+    )
+
+
 def _masked_sender(websocket: Any) -> Any:
-    """``websocket.send_frame`` for a client (masked frames, RFC 6455 section 5.3) with the
-    payload masked in one integer XOR instead of python-can-remote's loop over the bytes (the
-    costliest step of sending a frame: about 2/3 of it). Same bytes: the same framing, and the
-    masking key drawn as python-can-remote draws it."""
+    """``websocket.send_frame`` for a client (:func:`masked_frame`: the payload masked in one
+    integer XOR instead of python-can-remote's loop over the bytes, the costliest step of
+    sending a frame). Same bytes on the wire."""
 
     def send_frame(opcode: int, data: bytes | bytearray = b"") -> None:
-        length = len(data)
-        frame = bytearray((opcode | 0x80, 0x80))
-        if length <= 125:
-            frame[1] |= length
-        elif length <= 0xFFFF:
-            frame[1] |= 126
-            frame += struct.pack(">H", length)
-        else:
-            frame[1] |= 127
-            frame += struct.pack(">Q", length)
-        key = bytes([random.getrandbits(8) for _ in range(4)])
-        frame += key
-        if length:
-            stream = (key * (length // 4 + 1))[:length]
-            masked = int.from_bytes(data, "big") ^ int.from_bytes(stream, "big")
-            frame += masked.to_bytes(length, "big")
+        frame = masked_frame(opcode, data)
         with websocket._send_lock:
             if not websocket.closed:
                 websocket.socket.sendall(frame)
@@ -402,27 +518,14 @@ def _masked_sender(websocket: Any) -> Any:
     return send_frame
 
 
-class _Capture:
-    """A socket that keeps what is written to it (to encode a frame once for every client)."""
-
-    def __init__(self) -> None:
-        self.data = b""
-
-    def sendall(self, data: bytes | bytearray) -> None:
-        self.data = bytes(data)
-
-
-_capture = _Capture()
-_encoder = RemoteProtocolBase(WebSocket(None, "can.binary+json.v1", sock=_capture))
-_encoder_lock = threading.Lock()
-
-
-def _encode_binary(msg: can.Message) -> bytes:
-    """``msg`` as the hub sends it to a client of the binary protocol: the WebSocket frame
-    (server side, unmasked) that python-can-remote's own ``send_msg`` writes."""
-    with _encoder_lock:
-        _encoder.send_msg(msg)
-        return _capture.data
+def server_frame(payload: bytes | bytearray) -> bytes:
+    """A final binary WebSocket frame from the hub (unmasked, RFC 6455 section 5.2)."""
+    length = len(payload)
+    if length <= 125:
+        return bytes((0x80 | _WS_BINARY, length)) + payload
+    if length <= 0xFFFF:
+        return bytes((0x80 | _WS_BINARY, 126)) + struct.pack(">H", length) + payload
+    return bytes((0x80 | _WS_BINARY, 127)) + struct.pack(">Q", length) + payload
 
 
 def _channel_queues(bus: Any) -> list[Any]:
@@ -456,11 +559,11 @@ class _ClientList(list[Any]):
     def append(self, protocol: Any) -> None:
         # called by the request handler (the connection's reading thread) before protocol.run()
         # starts the send thread
-        forward = protocol.send_msg
+        send_to_client = protocol.send_msg
 
         def send_msg(msg: can.Message) -> None:
             try:
-                forward(msg)
+                send_to_client(msg)
             except OSError as exc:
                 logger.info("hub: client connection lost while forwarding (%s)", exc)
                 protocol.running = False
@@ -473,25 +576,31 @@ class _ClientList(list[Any]):
 
         def fan_out(msg: can.Message, timeout: float | None = None) -> None:
             """What the backend bus's send did (python-can's virtual interface), without its
-            queues and per-frame thread hand-offs: every other client whose filters match (and
-            the sender if it asked for its own frames) gets the frame, stamped with the hub's
-            time.time(); frames read in one go go out together."""
+            queues and per-frame thread hand-offs (for a frame that came as a ``can.Message``:
+            a JSON client's, a periodic task's)."""
             stamped = copy.copy(msg)
             stamped.timestamp = time.time()
+            forward(binary_payload(stamped), stamped)
+
+        def forward(payload: bytearray, msg: can.Message | None = None) -> None:
+            """Every other client whose filters match (and the sender if it asked for its own
+            frames) gets the frame ``payload`` (python-can-remote's binary CAN message, stamped
+            with the hub's time.time()); a ``can.Message`` is made only for a client that needs
+            one (filters, JSON). Frames read in one go go out together."""
             if threading.current_thread() is reader and getattr(_deferred, "sockets", None) is None:
                 _deferred.sockets = {}  # sent by the reader before it waits for more input
-            wire: bytes | None = None  # the frame as python-can-remote's binary protocol has it
+            wire = server_frame(payload)
             with clients.lock:
                 for other in clients:
                     if other is protocol and not backend.receive_own_messages:
                         continue
-                    if not other.bus._matches_filters(stamped):
-                        continue
-                    if not other._use_binary:
-                        other.send_msg(stamped)  # a can.json.v1 client
-                        continue
-                    if wire is None:
-                        wire = _encode_binary(stamped)
+                    if other.bus._filters is not None or not other._use_binary:
+                        msg = msg or message_from_binary(payload)
+                        if not other.bus._matches_filters(msg):
+                            continue
+                        if not other._use_binary:
+                            other.send_msg(msg)  # a can.json.v1 client
+                            continue
                     try:
                         if not other._ws.closed:
                             other._ws.socket.sendall(wire)
@@ -505,8 +614,27 @@ class _ClientList(list[Any]):
                     listed = clients.queues()
                     for q in others:
                         if q not in listed:
-                            q.put(copy.copy(stamped))
+                            q.put(message_from_binary(payload))
 
+        read_message = protocol.recv
+        websocket = protocol._ws
+
+        def recv(timeout: float | None = None) -> Any:
+            """python-can-remote's ``recv`` for the connection's reading loop, but a binary CAN
+            message is forwarded as it came (restamped; no ``can.Message`` on the way) and
+            None returned for it, as for a frame that is not an event."""
+            if not websocket.wait(timeout):
+                return None
+            frame = websocket.read_frame()
+            if is_binary_message(*frame):
+                payload = frame[1]
+                payload[1:9] = _TIMESTAMP.pack(time.time())
+                forward(payload)
+                return None
+            sock.unread_frame(frame)
+            return read_message(0.0)
+
+        protocol.recv = recv
         backend.send = fan_out
         with self.lock:
             # frames sent to this client between its backend bus's creation and now waited in

@@ -105,7 +105,7 @@ logger = logging.getLogger(__name__)
 SIM_CLOCK_PRODUCER: Final = 0
 _F = TypeVar("_F", bound=Frame)
 #: how long one wait of the receive thread lasts, s (bounds the time ``stop`` takes)
-_THREAD_POLL_S: Final = 0.1
+_THREAD_POLL_S: Final = 0.01
 
 
 def _producers() -> dict[int, int]:

@@ -175,24 +175,25 @@ class ControllerProcess:
         """
         self.link.nmt(NmtCommand.ENTER_PRE_OPERATIONAL)
         mismatches: list[str] = []
-        for node in (NODE_PROPOFOL_PUMP, NODE_REMIFENTANIL_PUMP):
-            drug, _ = PUMP_DRUGS[node]
-            expected_conc = self.concentrations_ug_ml[node]
-            read_drug = self.link.sdo_read(node, OD_DRUG_CODE)
-            read_conc = self.link.sdo_read(node, OD_CONCENTRATION)
-            read_max = self.link.sdo_read(node, OD_MAX_RATE)
-            if read_drug != drug:
-                mismatches.append(
-                    f"node 0x{node:02X}, object 0x{OD_DRUG_CODE:04X} (drug code): "
-                    f"expected {int(drug)} ({drug.name}), read {read_drug}"
-                )
-            if read_conc != expected_conc:
-                mismatches.append(
-                    f"node 0x{node:02X}, object 0x{OD_CONCENTRATION:04X} (concentration in "
-                    f"ug/mL): expected {expected_conc}, read {read_conc}"
-                )
-            if not mismatches:
-                self.setups[node] = PumpSetup(node, DrugCode(read_drug), read_conc, read_max)
+        with self.link.receiving():  # one receive thread feeds the six SDO reads
+            for node in (NODE_PROPOFOL_PUMP, NODE_REMIFENTANIL_PUMP):
+                drug, _ = PUMP_DRUGS[node]
+                expected_conc = self.concentrations_ug_ml[node]
+                read_drug = self.link.sdo_read(node, OD_DRUG_CODE)
+                read_conc = self.link.sdo_read(node, OD_CONCENTRATION)
+                read_max = self.link.sdo_read(node, OD_MAX_RATE)
+                if read_drug != drug:
+                    mismatches.append(
+                        f"node 0x{node:02X}, object 0x{OD_DRUG_CODE:04X} (drug code): "
+                        f"expected {int(drug)} ({drug.name}), read {read_drug}"
+                    )
+                if read_conc != expected_conc:
+                    mismatches.append(
+                        f"node 0x{node:02X}, object 0x{OD_CONCENTRATION:04X} (concentration in "
+                        f"ug/mL): expected {expected_conc}, read {read_conc}"
+                    )
+                if not mismatches:
+                    self.setups[node] = PumpSetup(node, DrugCode(read_drug), read_conc, read_max)
         if mismatches:
             self.link.nmt(NmtCommand.STOP, (0,))
             raise BootRefusedError("; ".join(mismatches))

@@ -303,6 +303,7 @@ class Emulator:
         self.ack_timeout_s = float(ack_timeout_s)
         self.startup_timeout_s = float(startup_timeout_s)
         self.on_record = on_record
+        self._pending: tuple[EmulatorRecord, bool] | None = None
         self._wall = wall_clock
         self.stop_requested = threading.Event()
         self.ack_misses = 0
@@ -484,12 +485,21 @@ class Emulator:
             return ExitReason.NO_CONTROLLER
         self._wall_t0 = self._wall()
         lockstep = self.mode is ClockMode.LOCKSTEP
+        try:
+            return self._ticks(lockstep)
+        finally:
+            self._write_pending()
+
+    def _ticks(self, lockstep: bool) -> ExitReason:
+        core, ep = self.core, self.endpoint
         for k in range(self.n_ticks + 1):
             self._t = k * TICK_S
             readings = core.advance(self._t)
             lost = NODE_CONTROLLER in ep.lost_heartbeats(self._t)
             with ep.sending_together():  # one write to a hub for the tick's frames
                 self._send_tick(readings)
+            # the previous tick's row is written while the controller works on this one
+            self._write_pending()
             if lost:
                 logger.error(
                     "t = %g s: controller heartbeat lost (%.1f s): pumps in their deadman "
@@ -520,8 +530,16 @@ class Emulator:
         return ExitReason.FINISHED
 
     def _emit(self, missed: bool) -> None:
+        """Take the tick's row now; it is written by :meth:`_write_pending` (off the lockstep
+        critical path: after the next tick's frames are sent, and on every way out)."""
         if self.on_record is not None:
-            self.on_record(self.core.record(), missed)
+            self._write_pending()
+            self._pending = (self.core.record(), missed)
+
+    def _write_pending(self) -> None:
+        pending, self._pending = self._pending, None
+        if pending is not None and self.on_record is not None:
+            self.on_record(*pending)
 
     def summary(self, reason: ExitReason) -> dict[str, object]:
         """What the run did, for ``emulator_summary.json``."""
