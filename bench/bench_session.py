@@ -4,8 +4,12 @@ baseline, :func:`tiva_hil.closed_loop.run_closed_loop`), all measured in this ru
 
 - lockstep speed: simulated s per wall s from the arrival of SIM_CLOCK(0) to that of
   SIM_CLOCK(finished) at an observer connection on the hub (process start-up, imports and the
-  controller's solver construction excluded), for the PID and the MMPC; the baseline is
-  ``run_closed_loop`` of the same duration in this process (controller built beforehand);
+  controller's solver construction excluded), for the PID, the MMPC with our SQP solver and
+  the MMPC with IPOPT (``tiva-controller --solver ipopt``, the paper's solver, about 10x
+  slower per step); the baseline is ``run_closed_loop`` of the same duration and solver in this
+  process (controller built beforehand); each case runs ``--repeat`` times, session and
+  baseline in turn, and the medians are compared (one run swings by a quarter on this
+  2-core machine);
 - CPU time per simulated second of the session's hub, controller and emulator processes over
   the same interval (``/proc/PID/stat``; the session's bus.log logger runs in this process and is
   not counted) against the in-process loop's (``time.process_time``): on a loaded machine the
@@ -115,7 +119,9 @@ def cpu_time_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def session_speed(controller: str, minutes: float, out: Path) -> tuple[float, dict[str, float]]:
+def session_speed(
+    controller: str, minutes: float, out: Path, solver: str = "sqp"
+) -> tuple[float, dict[str, float]]:
     """Simulated s per wall s, and CPU s per simulated s of the hub, controller and emulator
     processes between SIM_CLOCK(0) and SIM_CLOCK(t_end)."""
     t_end_ms = round(minutes * 60.0) * 1000
@@ -137,6 +143,7 @@ def session_speed(controller: str, minutes: float, out: Path) -> tuple[float, di
                     minutes=minutes,
                     interface="remote",
                     channel=hub.url,
+                    controller_args=("--solver", solver),
                 )
             )
     if not result.ok or observer.clock_start is None or observer.clock_end is None:
@@ -145,10 +152,10 @@ def session_speed(controller: str, minutes: float, out: Path) -> tuple[float, di
     return minutes * 60.0 / (observer.clock_end - observer.clock_start), cpu
 
 
-def in_process_speed(controller: str, minutes: float) -> tuple[float, float]:
+def in_process_speed(controller: str, minutes: float, solver: str = "sqp") -> tuple[float, float]:
     """Simulated s per wall s, and CPU s per simulated s, of the in-process loop."""
     spec = nominal_spec(DEFAULT_COVARIATES)
-    law = make_controller(controller, spec)  # type: ignore[arg-type]
+    law = make_controller(controller, spec, solver_method=solver)  # type: ignore[arg-type]
     t0, c0 = time.perf_counter(), time.process_time()
     run_closed_loop(spec, law, LoopSettings(duration_s=minutes * 60.0))
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
@@ -198,7 +205,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--minutes", type=float, default=10.0, help="session length (10)")
     parser.add_argument(
-        "--controllers", default="pid,mmpc", help="comma-separated controllers (pid,mmpc)"
+        "--cases",
+        default="pid,mmpc,mmpc-ipopt",
+        help="comma-separated controller[-solver] cases (pid,mmpc,mmpc-ipopt)",
+    )
+    parser.add_argument(
+        "--repeat", type=int, default=3, help="runs of each case, session and loop in turn (3)"
     )
     parser.add_argument(
         "--no-latency", action="store_true", help="skip the real-time latency measurement"
@@ -206,18 +218,34 @@ def main() -> None:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-session-") as tmp:
         out = Path(tmp)
-        for controller in args.controllers.split(","):
-            bus, bus_cpu = session_speed(controller, args.minutes, out)
-            base, base_cpu = in_process_speed(controller, args.minutes)
+        for case in args.cases.split(","):
+            controller, _, solver = case.partition("-")
+            runs = []
+            for k in range(args.repeat):
+                (out / f"{case}-{k}").mkdir()
+                runs.append(
+                    (
+                        session_speed(
+                            controller, args.minutes, out / f"{case}-{k}", solver or "sqp"
+                        ),
+                        in_process_speed(controller, args.minutes, solver or "sqp"),
+                    )
+                )
+            bus = statistics.median(r[0][0] for r in runs)
+            base = statistics.median(r[1][0] for r in runs)
+            each = ", ".join(f"{r[0][0] / r[1][0]:.3f}" for r in runs)
             print(
-                f"{controller:5s} lockstep over the hub: {bus:8.1f} x real time; in-process "
-                f"loop: {base:8.1f} x real time; ratio session / in-process {bus / base:.3f}"
+                f"{case:10s} lockstep over the hub: {bus:8.1f} x real time; in-process "
+                f"loop: {base:8.1f} x real time; ratio session / in-process {bus / base:.3f} "
+                f"(medians of {args.repeat}; runs {each})"
             )
+            bus_cpu = {k: statistics.median(r[0][1][k] for r in runs) for k in runs[0][0][1]}
+            base_cpu = statistics.median(r[1][1] for r in runs)
             parts = ", ".join(f"{k} {v * 1e3:.3f}" for k, v in bus_cpu.items())
             total = sum(bus_cpu.values())
             print(
-                f"      CPU per simulated s: session {total * 1e3:.3f} ms ({parts}); in-process "
-                f"{base_cpu * 1e3:.3f} ms; ratio {total / base_cpu:.2f}"
+                f"           CPU per simulated s: session {total * 1e3:.3f} ms ({parts}); "
+                f"in-process {base_cpu * 1e3:.3f} ms; ratio {total / base_cpu:.2f}"
             )
         if args.no_latency:
             return

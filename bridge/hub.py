@@ -245,18 +245,9 @@ class BufferedSocket:
             if not data:
                 raise WebsocketClosed(1006, "Socket closed unexpectedly")
             self._rx, self._rx_pos = data, 0
-        rx, pos = self._rx, self._rx_pos
-        if len(rx) - pos >= 2:
-            b1, b2 = rx[pos], rx[pos + 1]
-            length = b2 & 0x7F
-            if length < 126:
-                start = pos + (6 if b2 & 0x80 else 2)
-                end = start + length
-                if end <= len(rx):
-                    self._rx_pos = end
-                    if b2 & 0x80:
-                        return b1 & 0xF, unmask(rx[start:end], rx[pos + 2 : start])
-                    return b1 & 0xF, bytearray(rx[start:end])
+        frame = self.take_frame()
+        if frame is not None:
+            return frame
         b1, b2 = read_exactly(2)
         length = b2 & 0x7F
         if length == 126:
@@ -266,6 +257,23 @@ class BufferedSocket:
         key = read_exactly(4) if b2 & 0x80 else None
         data = read_exactly(length)
         return b1 & 0xF, (data if key is None else unmask(data, key))
+
+    def take_frame(self) -> tuple[int, bytearray] | None:
+        """The next frame if the buffer holds all of it and it is short (< 126 bytes, as
+        CAN messages are), else None; never blocks and never reads the socket."""
+        rx, pos = self._rx, self._rx_pos
+        if len(rx) - pos < 2 or self._unread is not None:
+            return None
+        b1, b2 = rx[pos], rx[pos + 1]
+        length = b2 & 0x7F
+        start = pos + (6 if b2 & 0x80 else 2)
+        end = start + length
+        if length >= 126 or end > len(rx):
+            return None
+        self._rx_pos = end
+        if b2 & 0x80:
+            return b1 & 0xF, unmask(rx[start:end], rx[pos + 2 : start])
+        return b1 & 0xF, bytearray(rx[start:end])
 
     def unread_frame(self, frame: tuple[int, bytearray]) -> None:
         """Put ``frame`` back: the next :meth:`read_frame` returns it."""
@@ -580,30 +588,37 @@ class _ClientList(list[Any]):
             a JSON client's, a periodic task's)."""
             stamped = copy.copy(msg)
             stamped.timestamp = time.time()
-            forward(binary_payload(stamped), stamped)
+            forward([binary_payload(stamped)])
 
-        def forward(payload: bytearray, msg: can.Message | None = None) -> None:
-            """Every other client whose filters match (and the sender if it asked for its own
-            frames) gets the frame ``payload`` (python-can-remote's binary CAN message, stamped
-            with the hub's time.time()); a ``can.Message`` is made only for a client that needs
-            one (filters, JSON). Frames read in one go go out together."""
+        def forward(payloads: list[bytearray]) -> None:
+            """Every other client (and the sender if it asked for its own frames) gets the
+            frames ``payloads`` (python-can-remote's binary CAN messages, stamped with the hub's
+            time.time()) that its filters pass, in order: one write per client for the lot.
+            A ``can.Message`` is made only for a client that needs one (filters, JSON)."""
             if threading.current_thread() is reader and getattr(_deferred, "sockets", None) is None:
                 _deferred.sockets = {}  # sent by the reader before it waits for more input
-            wire = server_frame(payload)
+            wire = b"".join(map(server_frame, payloads))
+            messages: list[can.Message] | None = None
             with clients.lock:
                 for other in clients:
                     if other is protocol and not backend.receive_own_messages:
                         continue
+                    data = wire
                     if other.bus._filters is not None or not other._use_binary:
-                        msg = msg or message_from_binary(payload)
-                        if not other.bus._matches_filters(msg):
-                            continue
+                        messages = messages or [message_from_binary(p) for p in payloads]
+                        passed = [
+                            (m, p)
+                            for m, p in zip(messages, payloads, strict=True)
+                            if other.bus._matches_filters(m)
+                        ]
                         if not other._use_binary:
-                            other.send_msg(msg)  # a can.json.v1 client
+                            for m, _ in passed:
+                                other.send_msg(m)  # a can.json.v1 client
                             continue
+                        data = b"".join(server_frame(p) for _, p in passed)
                     try:
-                        if not other._ws.closed:
-                            other._ws.socket.sendall(wire)
+                        if data and not other._ws.closed:
+                            other._ws.socket.sendall(data)
                     except OSError as exc:
                         logger.info("hub: client connection lost while forwarding (%s)", exc)
                         other.running = False
@@ -614,22 +629,30 @@ class _ClientList(list[Any]):
                     listed = clients.queues()
                     for q in others:
                         if q not in listed:
-                            q.put(message_from_binary(payload))
+                            for p in payloads:
+                                q.put(message_from_binary(p))
 
         read_message = protocol.recv
         websocket = protocol._ws
 
         def recv(timeout: float | None = None) -> Any:
-            """python-can-remote's ``recv`` for the connection's reading loop, but a binary CAN
-            message is forwarded as it came (restamped; no ``can.Message`` on the way) and
-            None returned for it, as for a frame that is not an event."""
+            """python-can-remote's ``recv`` for the connection's reading loop, but binary CAN
+            messages are forwarded as they came (restamped; no ``can.Message`` on the way),
+            every one the read brought at once, and None returned for them, as for a frame that
+            is not an event."""
             if not websocket.wait(timeout):
                 return None
-            frame = websocket.read_frame()
-            if is_binary_message(*frame):
+            frame: tuple[int, bytearray] | None = websocket.read_frame()
+            payloads = []
+            stamp = _TIMESTAMP.pack(time.time())
+            while frame is not None and is_binary_message(*frame):
                 payload = frame[1]
-                payload[1:9] = _TIMESTAMP.pack(time.time())
-                forward(payload)
+                payload[1:9] = stamp
+                payloads.append(payload)
+                frame = sock.take_frame()
+            if payloads:
+                forward(payloads)
+            if frame is None:
                 return None
             sock.unread_frame(frame)
             return read_message(0.0)

@@ -301,6 +301,13 @@ def build_parser() -> argparse.ArgumentParser:
         default="corrected",
         help="controller preset (default %(default)s)",
     )
+    parser.add_argument(
+        "--solver",
+        choices=("sqp", "ipopt"),
+        default="sqp",
+        help="NLP solver of the NMPC and MMPC: sqp (CasADi sqpmethod with DAQP, compiled; "
+        "default) or ipopt (interpreted, about 10x slower)",
+    )
     who = parser.add_mutually_exclusive_group()
     who.add_argument(
         "--patient",
@@ -371,6 +378,7 @@ def _write_summary(path: Path, outcome: Outcome, args: argparse.Namespace, proc:
         **outcome.details,
         "controller": args.controller,
         "preset": args.preset,
+        "solver": args.solver if args.controller != "pid" else None,
         "node_id": f"0x{NODE_CONTROLLER:02X}",
     }
     if proc is not None:
@@ -432,7 +440,9 @@ def main(argv: list[str] | None = None) -> int:
         rerun = SessionRecorder(
             args.recording_dir or args.out, "controller", RecordingOptions.from_args(args)
         )
-        controller = make_controller(args.controller, _patient_spec(args), args.preset)
+        controller = make_controller(
+            args.controller, _patient_spec(args), args.preset, solver_method=args.solver
+        )
         link = ControllerLink(
             open_bus_from_args(args), heartbeat_timeout_s=args.heartbeat_timeout_s
         )
