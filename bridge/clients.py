@@ -54,6 +54,7 @@ from protocols.frames import (
     PumpStatus,
     PumpVolume,
     SimAck,
+    SimClock,
 )
 from protocols.ids import (
     COB_BIS_PROC1,
@@ -79,6 +80,7 @@ __all__ = [
     "MonitorClient",
     "PumpClient",
     "SdoReadError",
+    "TickCompletion",
     "is_tick_end",
 ]
 
@@ -355,3 +357,35 @@ class ControllerLink:
 def is_tick_end(frame: Frame) -> bool:
     """The monitor's heartbeat: the last frame of a lockstep tick (SESSION_CONTRACT step 3)."""
     return isinstance(frame, Heartbeat) and frame.node_id == NODE_BIS_MONITOR
+
+
+class TickCompletion:
+    """When the controller runs a tick: SIM_CLOCK(t) and the monitor's heartbeat, in either
+    order, complete tick t, and each tick runs once.
+
+    In lockstep one sender (the emulator) sends SIM_CLOCK(t) first and the monitor's heartbeat
+    last, so the tick runs on the heartbeat with all the tick's frames in. In real time through
+    ``tiva-bridge`` gateways the clock and the monitor's frames come from different senders and
+    may pass each other on the way: a heartbeat that comes before SIM_CLOCK(t) completes tick t
+    when the clock comes (a rule that waited for the heartbeat after the clock would skip tick
+    t). Heartbeats before the first SIM_CLOCK (boot-up) complete nothing.
+    """
+
+    def __init__(self) -> None:
+        #: the latest SIM_CLOCK (None before the first)
+        self.clock: SimClock | None = None
+        self._done_t_ms: int | None = None
+        self._end_seen = False
+
+    def on_frame(self, frame: Frame) -> SimClock | None:
+        """Take a delivered frame; the clock of the tick it completes, or None."""
+        if isinstance(frame, SimClock):
+            self.clock = frame
+        elif self.clock is not None and is_tick_end(frame):
+            self._end_seen = True
+        clock = self.clock
+        if not self._end_seen or clock is None or clock.t_ms == self._done_t_ms:
+            return None
+        self._done_t_ms = clock.t_ms
+        self._end_seen = False
+        return clock

@@ -6,8 +6,10 @@ It opens the bus (python-can configuration, :mod:`bridge.bus`), builds the contr
 full):
 
 * until the first SIM_CLOCK it sends its heartbeat every wall second (the emulator starts tick 0
-  once it has seen it); on SIM_CLOCK(t) it starts tick t; the monitor's heartbeat (the tick's
-  last frame) completes it;
+  once it has seen it); SIM_CLOCK(t) and the monitor's heartbeat (the tick's last frame in
+  lockstep) complete tick t together, in either order (through ``tiva-bridge`` gateways in real
+  time they come from different senders and may arrive swapped), each tick once; receiving
+  runs in this thread (:meth:`bridge.clients.ControllerLink.get`), but during the SDO reads;
 * at the first tick it boots the devices: NMT pre-operational to 0x21, 0x22, 0x30; SDO reads of
   the drug code (0x2000), concentration (0x2001) and maximum rate (0x2003) of both pumps; on a
   drug or concentration that differs from what it was told it logs every mismatch (node, object,
@@ -16,6 +18,8 @@ full):
 * every tick: :meth:`controllers.supervisor.ControllerCore.on_tick` (the controller runs at its
   sampling instants; stale/invalid BIS hold with EMCY 0xFF10; pump alarms reported), then the
   PUMP_CMD frames, its EMCY frames, its heartbeat and, in lockstep, SIM_ACK(t);
+* ``--solver sqp|ipopt`` picks the NMPC/MMPC solver (sqp, the compiled default, or the
+  paper's IPOPT);
 * it watches the heartbeat of every device on the monotonic wall clock: a device silent for
   ``--heartbeat-timeout-s`` (in lockstep counted from the later of its heartbeat and the last
   SIM_ACK) ends the process with :data:`EXIT_PEER_LOST`.
@@ -54,7 +58,7 @@ from bridge.clients import (
     ControllerLink,
     DeviceClients,
     SdoReadError,
-    is_tick_end,
+    TickCompletion,
 )
 from bridge.recording import RecordingOptions, SessionRecorder, add_recording_arguments
 from controllers.base import CONTROLLER_NAMES, CONTROLLER_PRESETS, Controller, make_controller
@@ -237,8 +241,7 @@ class ControllerProcess:
     def run(self, signals: _Signals) -> Outcome:
         """Follow the clock until finished, a signal, a lost device or a failure."""
         started = time.monotonic()
-        clock: SimClock | None = None
-        done_t_ms: int | None = None
+        ticks = TickCompletion()
         released: float | None = None  # monotonic time of the last completed tick
         announced: float | None = None  # monotonic time of the last heartbeat before a clock
         while True:
@@ -255,14 +258,14 @@ class ControllerProcess:
                 if isinstance(frame, SimClock):
                     if frame.state is ClockState.FINISHED:
                         return Outcome(EXIT_OK, f"SIM_CLOCK finished at t = {frame.t_s:g} s")
-                    clock = frame
                     self.mode = frame.mode
                 else:
-                    self.clients.update(frame, 0.0 if clock is None else clock.t_s)
-                    if is_tick_end(frame) and clock is not None and clock.t_ms != done_t_ms:
-                        self.tick(clock)
-                        done_t_ms = clock.t_ms
-                        released = time.monotonic()
+                    self.clients.update(frame, 0.0 if ticks.clock is None else ticks.clock.t_s)
+                complete = ticks.on_frame(frame)
+                if complete is not None:
+                    self.tick(complete)
+                    released = time.monotonic()
+            clock = ticks.clock
             now = time.monotonic()
             if clock is None and (announced is None or now - announced >= _ANNOUNCE_PERIOD_S):
                 # the emulator starts tick 0 once it has seen the controller's heartbeat

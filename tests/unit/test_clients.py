@@ -13,14 +13,17 @@ import can
 import canopen
 import pytest
 
-from bridge.clients import ControllerLink, DeviceClients, SdoReadError
+from bridge.clients import ControllerLink, DeviceClients, SdoReadError, TickCompletion
 from bridge.node import Endpoint, Received
 from protocols.descriptions import pump_object_dictionary
 from protocols.frames import (
     BisFlags,
     BisProc1,
     BisProc3,
+    ClockMode,
+    ClockState,
     Emcy,
+    Frame,
     Heartbeat,
     Nmt,
     NmtCommand,
@@ -32,6 +35,7 @@ from protocols.frames import (
     PumpStatus,
     PumpVolume,
     SimAck,
+    SimClock,
 )
 
 #: liveness bound for a frame to cross the virtual bus (not a speed requirement)
@@ -174,3 +178,48 @@ def test_heartbeat_loss(link: ControllerLink, peer: tuple[Endpoint, list[Receive
     # in lockstep the silence counts from the later of the beat and the last SIM_ACK
     assert link.lost_devices(last + 3.0, since_s=last + 1.0) == ()
     assert link.lost_devices(last + 4.0, since_s=last + 1.0) == (0x21,)
+
+
+# ------------------------------------------------------------------ when a tick runs
+
+
+def _clock(t_s: int, mode: ClockMode = ClockMode.LOCKSTEP) -> SimClock:
+    return SimClock(t_s * 1000, mode, ClockState.RUNNING)
+
+
+def _heartbeat(node: int) -> Heartbeat:
+    return Heartbeat(node, NmtState.OPERATIONAL)
+
+
+def _completed(frames: list[Frame]) -> list[int]:
+    """The ticks (t_ms) that TickCompletion runs for this arrival order."""
+    ticks = TickCompletion()
+    done = (ticks.on_frame(f) for f in frames)
+    return [clock.t_ms for clock in done if clock is not None]
+
+
+def test_a_lockstep_tick_runs_on_the_monitor_heartbeat_after_its_clock() -> None:
+    frames: list[Frame] = []
+    for t in range(3):
+        frames += [_clock(t), _heartbeat(0x21), _heartbeat(0x22), _heartbeat(0x30)]
+    ticks = TickCompletion()
+    runs = [ticks.on_frame(f) for f in frames]
+    # each tick on its own last frame (the monitor's heartbeat), nothing else runs one
+    assert [i for i, r in enumerate(runs) if r is not None] == [3, 7, 11]
+    assert [r.t_ms for r in runs if r is not None] == [0, 1000, 2000]
+
+
+def test_a_heartbeat_that_passes_the_clock_completes_the_next_tick_when_it_comes() -> None:
+    # through gateways the monitor's heartbeat of tick 1 arrives before SIM_CLOCK(1): the old
+    # rule (the heartbeat after the clock) skipped tick 1
+    order = [_clock(0), _heartbeat(0x30), _heartbeat(0x30), _clock(1), _clock(2), _heartbeat(0x30)]
+    assert _completed(order) == [0, 1000, 2000]
+
+
+def test_each_tick_runs_once_and_boot_heartbeats_complete_nothing() -> None:
+    boot = [Heartbeat(0x30, NmtState.BOOTUP), _heartbeat(0x30)]
+    assert _completed(boot) == []
+    order = [*boot, _clock(0), _heartbeat(0x21), _heartbeat(0x30), _heartbeat(0x30), _clock(0)]
+    assert _completed(order) == [0]
+    # the pump heartbeats are not the tick's end
+    assert _completed([_clock(5), _heartbeat(0x21), _heartbeat(0x22)]) == []
