@@ -241,7 +241,7 @@ class BufferedSocket:
             frame, self._unread = self._unread, None
             return frame
         if self._rx_pos >= len(self._rx):  # one system call takes what the kernel has
-            data = self._sock.recv(_RECV_SIZE)
+            data = self._fill()
             if not data:
                 raise WebsocketClosed(1006, "Socket closed unexpectedly")
             self._rx, self._rx_pos = data, 0
@@ -279,9 +279,20 @@ class BufferedSocket:
         """Put ``frame`` back: the next :meth:`read_frame` returns it."""
         self._unread = frame
 
+    def _fill(self) -> bytes:
+        """One ``recv`` of what the kernel has (it may block). What this thread queued
+        (:func:`sending_together`) goes out first, as before a wait: a reader that blocks in
+        the middle of its input must not hold back the frames it has forwarded."""
+        if getattr(_deferred, "sockets", None) is not None:
+            try:
+                flush_deferred()
+            except OSError as exc:  # that connection's own reader or writer sees it too
+                logger.debug("hub: a queued send failed (%s)", exc)
+        return self._sock.recv(_RECV_SIZE)
+
     def recv_into(self, buffer: Any, nbytes: int = 0) -> int:
         if self._rx_pos >= len(self._rx):
-            data = self._sock.recv(_RECV_SIZE)
+            data = self._fill()
             if not data:
                 return 0
             self._rx, self._rx_pos = data, 0

@@ -665,12 +665,6 @@ def _wake_writers(hub: Hub) -> None:
             sock._cond.notify_all()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: frames the hub's reader queued (sending_together) stay queued while it blocks "
-    "in python-can-remote's read() after a PING, or in exact reads of a split frame; see the "
-    "report of tests/unit/test_hub_wire.py",
-)
 @pytest.mark.parametrize("tail", ["ping", "split frame"])
 def test_frames_read_before_the_reader_blocks_are_forwarded_at_once(
     monkeypatch: pytest.MonkeyPatch, tail: str
