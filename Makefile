@@ -17,6 +17,8 @@ run: $(STAMP)  ## the main job on the embedded default
 
 test: $(STAMP)  ## the whole test suite (as CI runs it)
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/mypy protocols bridge patient_emulator controllers tiva_hil
 	$(BIN)/python -m pytest -n 2 -q --ignore=tests/system --deselect tests/integration/test_via_serial.py
 	# the serial chain runs in real time (speed 5): alone on the machine, not beside other tests
 	$(BIN)/python -m pytest -q tests/integration/test_via_serial.py
@@ -28,6 +30,7 @@ test-vcan: $(STAMP)  ## the SocketCAN system tests in the QEMU micro-VM (apt-get
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 	$(BIN)/mypy protocols bridge patient_emulator controllers tiva_hil
 
 bench: $(STAMP)

@@ -223,7 +223,7 @@ def _symbolic(structure: NmpcStructure, with_hessian: bool = True) -> _Symbolic:
     impulse: list[list[ca.SX]] = [[], []]
     interactions = []
     for k in range(n):
-        total = 0
+        total = ca.SX(0)
         for d in range(N_DRUGS):
             x[d] = ca.mtimes(a_mat[d], x[d]) + b_vec[d] * w[N_DRUGS * k + d]
             total += x[d][ns - 1] / c50[d]
@@ -340,7 +340,7 @@ def _cache_key(structure: NmpcStructure) -> str:
     """Hash of the structure, the CasADi version and this module's source (the formulation)."""
     digest = hashlib.sha256()
     digest.update(repr(astuple(structure)).encode())
-    digest.update(ca.__version__.encode())
+    digest.update(ca.CasadiMeta.version().encode())
     digest.update(Path(__file__).read_bytes())
     return digest.hexdigest()[:20]
 
@@ -401,9 +401,9 @@ class _InPlace:
         self.outputs = outputs
         self._buffer, self._evaluate = function.buffer()
         for i, arr in enumerate(inputs):
-            self._buffer.set_arg(i, memoryview(arr))
+            self._buffer.set_arg(i, memoryview(arr.data), arr.nbytes)
         for i, arr in enumerate(outputs):
-            self._buffer.set_res(i, memoryview(arr))
+            self._buffer.set_res(i, memoryview(arr.data), arr.nbytes)
 
     def __call__(self) -> None:
         self._evaluate()

@@ -486,11 +486,11 @@ class Emulator:
         self._wall_t0 = self._wall()
         lockstep = self.mode is ClockMode.LOCKSTEP
         try:
-            return self._ticks(lockstep)
+            return self._ticks(lockstep, self._wall_t0)
         finally:
             self._write_pending()
 
-    def _ticks(self, lockstep: bool) -> ExitReason:
+    def _ticks(self, lockstep: bool, wall_t0: float) -> ExitReason:
         core, ep = self.core, self.endpoint
         for k in range(self.n_ticks + 1):
             self._t = k * TICK_S
@@ -522,7 +522,7 @@ class Emulator:
                         "t = %g s: no SIM_ACK within %.1f s", self._t, self.ack_timeout_s
                     )
             else:  # until the next tick's wall time, frames act as they come
-                self._serve_until(lambda: False, self._wall_t0 + (k + 1) * TICK_S / self.speed)
+                self._serve_until(lambda: False, wall_t0 + (k + 1) * TICK_S / self.speed)
             self._emit(missed)
             if self.stop_requested.is_set():
                 return ExitReason.STOPPED
