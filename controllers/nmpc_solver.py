@@ -400,10 +400,12 @@ class _InPlace:
         self.inputs = inputs
         self.outputs = outputs
         self._buffer, self._evaluate = function.buffer()
+        # CasADi's own two-argument form (the buffer's size from the memoryview); its stubs
+        # know only the three-argument one, which crashes here
         for i, arr in enumerate(inputs):
-            self._buffer.set_arg(i, memoryview(arr.data), arr.nbytes)
+            self._buffer.set_arg(i, memoryview(arr))  # type: ignore[call-arg, arg-type]
         for i, arr in enumerate(outputs):
-            self._buffer.set_res(i, memoryview(arr.data), arr.nbytes)
+            self._buffer.set_res(i, memoryview(arr))  # type: ignore[call-arg, arg-type]
 
     def __call__(self) -> None:
         self._evaluate()
