@@ -20,7 +20,8 @@ test: $(STAMP)  ## the whole test suite (as CI runs it)
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy protocols bridge patient_emulator controllers tiva_hil
 	$(BIN)/python -m pytest -n 2 -q --ignore=tests/system --deselect tests/integration/test_via_serial.py
-	# the serial chain runs in real time (speed 5): alone on the machine, not beside other tests
+	# the serial chain runs in real time (speed 5), its BIS compared with a lockstep session to
+	# 0.5: alone, so that other tests' load cannot shift its commands in simulated time
 	$(BIN)/python -m pytest -q tests/integration/test_via_serial.py
 	# real SocketCAN vcan0 in the QEMU micro-VM: alone too, and its summary line names the kernel
 	$(BIN)/python -m pytest -q -m system tests/system

@@ -268,7 +268,10 @@ class Emulator:
     ack_timeout_s, startup_timeout_s
         Wall-clock waits for SIM_ACK(t) and for the controller's first heartbeat, s.
     on_record
-        Called with each tick's row and whether its SIM_ACK was missed.
+        Called with each tick's row and whether its SIM_ACK was missed: the row is taken when
+        the tick ends, and handed over after the next tick's frames are sent (so that writing
+        it overlaps the controller's step instead of delaying the next tick), and on every way
+        out of :meth:`run`, so no row is lost.
     wall_clock
         Monotonic wall clock, s.
     """
