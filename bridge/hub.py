@@ -238,8 +238,8 @@ class BufferedSocket:
         frame (short frames, the only ones CAN traffic makes), else read with
         ``read_exactly(n)`` (python-can-remote's exact reads, which block until n bytes)."""
         if self._unread is not None:
-            frame, self._unread = self._unread, None
-            return frame
+            unread, self._unread = self._unread, None
+            return unread
         if self._rx_pos >= len(self._rx):  # one system call takes what the kernel has
             data = self._fill()
             if not data:
