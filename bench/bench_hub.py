@@ -9,7 +9,9 @@ identifier plus one.
   both clients on python-can's ``remote`` interface through :func:`bridge.bus.open_bus`
   (the shape of a bench session: controller and emulator in separate processes).
 
-Latency: one frame out, wait for its echo, ROUND_TRIPS times (after WARM_UP round trips).
+Latency: one frame out, wait for its echo, ROUND_TRIPS times (after WARM_UP round trips). The
+floor beside it: the bytes of one such frame through a bare relay process (two TCP connections
+on 127.0.0.1, no WebSocket, no python-can), what any hub of separate processes costs here.
 Throughput: FRAME_COUNT frames sent back to back, then their echoes collected; the figure is
 echoed frames per second (each frame crosses the bus twice). Clock: time.perf_counter_ns
 (monotonic). Run: ``.venv/bin/python bench/bench_hub.py``.
@@ -17,6 +19,7 @@ echoed frames per second (each frame crosses the bus twice). Clock: time.perf_co
 
 from __future__ import annotations
 
+import socket
 import statistics
 import subprocess
 import sys
@@ -140,9 +143,71 @@ def measure_hub() -> Result:
                 echo.stdout.close()
 
 
+#: the floor: a relay process that copies bytes between two TCP connections on 127.0.0.1 (one
+#: thread per direction, as the hub has one per connection), no WebSocket, no python-can
+RELAY = r"""
+import socket, sys, threading
+server = socket.create_server(("127.0.0.1", 0))
+print(server.getsockname()[1], flush=True)
+a, _ = server.accept()
+b, _ = server.accept()
+for s in (a, b):
+    s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+def copy(src, dst):
+    while data := src.recv(65536):
+        dst.sendall(data)
+    dst.shutdown(socket.SHUT_WR)
+threading.Thread(target=copy, args=(b, a), daemon=True).start()
+copy(a, b)
+"""
+
+#: the floor's echo peer: each read goes straight back (the bytes of one frame per round trip)
+RELAY_ECHO = r"""
+import socket, sys
+peer = socket.create_connection(("127.0.0.1", int(sys.argv[1])))
+peer.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+while data := peer.recv(65536):
+    peer.sendall(data)
+"""
+
+#: bytes of one classic CAN frame as python-can-remote's client sends it (masked WebSocket frame)
+FRAME_BYTES = 2 + 4 + 15 + 8
+
+
+def measure_floor() -> float:
+    """Median round trip of FRAME_BYTES through the bare relay, us."""
+    relay = subprocess.Popen([sys.executable, "-c", RELAY], stdout=subprocess.PIPE, text=True)
+    echo: subprocess.Popen[bytes] | None = None
+    try:
+        assert relay.stdout is not None
+        port = relay.stdout.readline().strip()
+        with socket.create_connection(("127.0.0.1", int(port))) as sock:
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            echo = subprocess.Popen([sys.executable, "-c", RELAY_ECHO, port])
+            payload = bytes(FRAME_BYTES)
+            rtt_ns = []
+            for k in range(WARM_UP + ROUND_TRIPS):
+                start = time.perf_counter_ns()
+                sock.sendall(payload)
+                got = 0
+                while got < FRAME_BYTES:
+                    got += len(sock.recv(65536))
+                if k >= WARM_UP:
+                    rtt_ns.append(time.perf_counter_ns() - start)
+        return statistics.median(rtt_ns) / 1e3
+    finally:
+        for process in (relay, echo):
+            if process is not None:
+                process.kill()
+                process.wait()
+        if relay.stdout is not None:
+            relay.stdout.close()
+
+
 def main() -> int:
     baseline = measure_virtual()
     hub = measure_hub()
+    floor_us = measure_floor()
     print(
         f"bench_hub: {ROUND_TRIPS} round trips, {FRAME_COUNT} frames back to back; "
         f"baseline = python-can virtual bus in one process, same run"
@@ -151,6 +216,10 @@ def main() -> int:
         f"round-trip latency median: hub {hub.rtt_median_us:.0f} us, "
         f"virtual {baseline.rtt_median_us:.0f} us "
         f"(hub/virtual {hub.rtt_median_us / baseline.rtt_median_us:.1f}x)"
+    )
+    print(
+        f"round-trip latency floor:  bare TCP relay process {floor_us:.0f} us (same process "
+        f"layout, no WebSocket, no python-can; hub/floor {hub.rtt_median_us / floor_us:.1f}x)"
     )
     print(
         f"round-trip latency p99:    hub {hub.rtt_p99_us:.0f} us, "
