@@ -74,6 +74,7 @@ import functools
 import json
 import logging
 import math
+import operator
 import signal
 import sys
 import threading
@@ -566,6 +567,10 @@ class Emulator:
 # ---------------------------------------------------------------------------------- the CLI
 
 
+#: the values of an EmulatorRecord in RECORD_FIELDS order
+_RECORD_VALUES = operator.attrgetter(*RECORD_FIELDS)
+
+
 class CsvRecorder:
     """Writes the per-step record, one flushed row per tick."""
 
@@ -577,7 +582,7 @@ class CsvRecorder:
         self.rows = 0
 
     def __call__(self, record: EmulatorRecord, missed: bool) -> None:
-        values = dataclasses.astuple(record)
+        values = _RECORD_VALUES(record)  # a flat record: astuple's deep copy is not needed
         self._writer.writerow(
             ["" if v is None else int(v) if isinstance(v, bool) else v for v in values]
             + [int(missed)]
