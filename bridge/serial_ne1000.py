@@ -381,7 +381,8 @@ class Ne1000Driver:
         return ne1000.RateData.parse(self._command(ne1000.Rate(self._address)).data).rate_ul_h
 
     def set_volume(self, volume: Decimal, unit: VolumeUnit = VolumeUnit.ML) -> None:
-        """VOL: the volume to dispense (the pump stops when it is reached), in ``unit``."""
+        """VOL: the volume to dispense (the pump stops when it is reached), in ``unit``; 0 clears
+        the target (the pump infuses until stopped, as a TIVA pump must)."""
         self._command(ne1000.Volume(self._address, unit=unit))
         self._command(ne1000.Volume(self._address, Decimal(volume)))
 

@@ -43,8 +43,8 @@ where the model needs one:
   1 uL/h resolution; a rate that rounds to 0 or exceeds the model's ``max_rate_ul_h`` is
   ``?OOR``. Rates take effect at once, also while pumping.
 - VOL: a target volume ends the infusion exactly when reached (status ``S``); no target (the
-  power-on default) infuses until stopped. VOL ML / VOL UL set the volume unit of VOL and DIS
-  replies (default from the diameter: UL up to 14.0 mm, ML above; our choice after the
+  power-on default, or VOL 0) infuses until stopped. VOL ML / VOL UL set the volume unit of VOL
+  and DIS replies (default from the diameter: UL up to 14.0 mm, ML above; our choice after the
   manual's automatic units, not checked on a real pump). DIS reports the model's
   infused volume (CLD INF resets it) on the 4-digit grid, in UL while it fits, else in ML.
 - DIA: 0.1 .. 80 mm (the NE-1000's range); it does not change the model. DIA, DIR and VOL set
@@ -500,7 +500,8 @@ class Ne1000Face(_PtyFace):
                 self._volume_unit = VolumeUnit(command.unit)
             else:
                 assert command.value is not None
-                self._target_ul = ne1000.decode_volume(command.value, self._volume_unit)
+                volume_ul = ne1000.decode_volume(command.value, self._volume_unit)
+                self._target_ul = volume_ul or None  # VOL 0: no target
             return ""
         if isinstance(command, ne1000.Dispensed):
             infused = Decimal(self._pump.infused_ul)
@@ -546,9 +547,7 @@ class Ne1000Face(_PtyFace):
 
     def _volume_text(self, volume_ul: Decimal) -> str:
         unit = self._volume_unit
-        if volume_ul == 0:
-            return f"0.000{unit}"
-        value = ne1000.quantise_number(volume_ul / unit.ul, "volume")
+        value = ne1000.quantise_number(volume_ul / unit.ul, "volume") if volume_ul else volume_ul
         return ne1000.VolumeData(value, unit).text()
 
     def _dis_unit(self, infused_ul: Decimal) -> VolumeUnit:

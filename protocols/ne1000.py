@@ -668,8 +668,9 @@ class Rate(_CommandBase):
 
 @dataclass(frozen=True)
 class Volume(_CommandBase):
-    """VOL: set the volume to dispense (value) or the volume unit (unit), or query (both None;
-    reply data :class:`VolumeData`). Value and unit travel in separate commands."""
+    """VOL: set the volume to dispense (value; 0: no target, the pump infuses until stopped)
+    or the volume unit (unit), or query (both None; reply data :class:`VolumeData`). Value and
+    unit travel in separate commands."""
 
     value: Decimal | None = None
     unit: VolumeUnit | None = None
@@ -682,12 +683,12 @@ class Volume(_CommandBase):
             raise ValueError(
                 f"volume: value {self.value} and unit {self.unit} given; send one per command"
             )
-        if self.value is not None:
+        if self.value is not None and self.value != 0:
             _check_representable(self.value, "volume value")
 
     def argument(self) -> str:
         if self.value is not None:
-            return format_command_number(self.value, "volume value")
+            return "0" if self.value == 0 else format_command_number(self.value, "volume value")
         return "" if self.unit is None else str(self.unit)
 
 
@@ -966,13 +967,14 @@ class RateData:
 
 @dataclass(frozen=True)
 class VolumeData:
-    """Data of a VOL query reply, e.g. ``5.000ML``."""
+    """Data of a VOL query reply, e.g. ``5.000ML`` (``0.000ML``: no target)."""
 
     value: Decimal
     unit: VolumeUnit
 
     def __post_init__(self) -> None:
-        _check_representable(self.value, "volume value")
+        if self.value != 0:
+            _check_representable(self.value, "volume value")
 
     @property
     def volume_ul(self) -> Decimal:
@@ -980,6 +982,8 @@ class VolumeData:
         return decode_volume(self.value, self.unit)
 
     def text(self) -> str:
+        if self.value == 0:
+            return f"0.000{self.unit}"
         return format_reply_number(self.value, "volume value") + str(self.unit)
 
     @classmethod

@@ -559,3 +559,17 @@ def test_bis_silence_and_unplugging() -> None:
         driver.close()
         runner.stop()
         face.unplug()
+
+
+def test_face_vol_0_clears_the_volume_target(hand: HandClient) -> None:
+    pump = hand.face.pump
+    hand.replies(0.0, frame("0SAF100"))
+    assert hand.replies(0.1, frame("0VOLUL")) == ["00S"]
+    assert hand.replies(0.1, frame("0VOL10")) == ["00S"]  # 10 uL
+    assert hand.replies(0.1, frame("0VOL0")) == ["00S"]  # no target: infuse until stopped
+    assert hand.replies(0.1, frame("0VOL")) == ["00S0.000UL"]
+    assert hand.replies(0.1, frame("0RAT3600UH")) == ["00S"]  # 1 uL/s
+    assert hand.replies(0.2, frame("0RUN")) == ["00I"]
+    # well past the 10 uL the cleared target would have stopped at
+    assert hand.replies(30.2, frame("0")) == ["00I"]
+    assert pump.infused_ul == pytest.approx(30.0, abs=1e-9)

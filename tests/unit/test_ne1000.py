@@ -346,6 +346,9 @@ def test_reply_data_types() -> None:
     assert RateData.from_rate_ul_h(12500).text() == "12.50MH"
     assert VolumeData.parse("5.000ML").volume_ul == 5000
     assert VolumeData(Decimal("250.0"), VolumeUnit.UL).text() == "250.0UL"
+    # no volume target (VOL 0, the power-on default) reads back as zero in the pump's form
+    assert VolumeData(Decimal(0), VolumeUnit.ML).text() == "0.000ML"
+    assert VolumeData.parse("0.000ML") == VolumeData(Decimal(0), VolumeUnit.ML)
     dispensed = DispensedData.parse("I1.234W0.000ML")
     assert (dispensed.infused_ul, dispensed.withdrawn_ul) == (1234, 0)
     assert dispensed.text() == "I1.234W0.000ML"
@@ -355,6 +358,17 @@ def test_reply_data_types() -> None:
         RateData.parse("12.50ML")
     with pytest.raises(Ne1000Error, match=r"not I<n>W<n><ML|UL>"):
         DispensedData.parse("1.234ML")
+
+
+def test_vol_0_clears_the_volume_target() -> None:
+    # the NE-1000 runs without a volume target after VOL 0; below the 0.001 grid minimum of
+    # other numbers, zero is still a value a driver must be able to send
+    command = Volume(3, Decimal(0))
+    assert command.text() == "3VOL0"
+    assert ne1000.decode_command(ne1000.decode_frame(command.encode())) == command
+    assert ne1000.decode_command(b"3VOL0.000") == command
+    with pytest.raises(ValueError, match=r"volume value: 0.0001 is below the minimum 0.001"):
+        Volume(3, Decimal("0.0001"))
 
 
 def test_command_value_invariants() -> None:
