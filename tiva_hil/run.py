@@ -115,6 +115,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="real time at this many simulated s per wall s (default: lockstep over can, "
         "1 over serial)",
     )
+    p.add_argument(
+        "--no-progress",
+        action="store_true",
+        help="no progress bar (simulated time and BIS, on a terminal only)",
+    )
     add_bus_arguments(p)
     p.set_defaults(func=_main)
 
@@ -144,6 +149,7 @@ def _main(args: argparse.Namespace) -> int:
         bitrate=args.bitrate,
         via=args.via,
         speed=args.speed,
+        progress=not args.no_progress,
     )
     print(f"tiva-hil run: {args.controller}, {args.minutes:g} min, session folder {out_dir}")
     result = run_session(config, sys.argv)

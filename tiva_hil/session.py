@@ -66,6 +66,9 @@ from controllers.process import READY_LINE as CONTROLLER_READY_LINE
 from patient_emulator.emulator_serial import FACES_FILE as SERIAL_FACES_FILE
 from patient_emulator.emulator_serial import READY_LINE as EMULATOR_READY_LINE
 from patient_emulator.pk import Covariates, Sex
+from protocols.errors import DecodeError
+from protocols.frames import BisProc1, SimClock
+from protocols.ids import COB_BIS_PROC1, COB_SIM_CLOCK
 from tiva_hil.metrics import induction_metrics
 
 logger = logging.getLogger(__name__)
@@ -155,6 +158,7 @@ class SessionConfig:
     grace_s: float = GRACE_S
     via: str = "can"
     speed: float | None = None
+    progress: bool = False
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.minutes) and self.minutes > 0):
@@ -396,6 +400,47 @@ def session_metrics(out: Path) -> dict[str, Any]:
     }
 
 
+class SessionProgress(can.Listener):  # type: ignore[misc]
+    """A progress bar of the session on stderr (tqdm; only on a terminal): simulated time
+    from the bus's SIM_CLOCK frames, and the BIS the monitor sends. A frame that does not
+    decode is skipped (the bar is for the eye; the session's own nodes count bad frames)."""
+
+    def __init__(
+        self, config: SessionConfig, file: IO[str] | None = None, disable: bool | None = None
+    ) -> None:
+        """``file``: where the bar goes (default stderr); ``disable``: None, off unless
+        ``file`` is a terminal."""
+        from tqdm import tqdm
+
+        self._bar = tqdm(
+            total=round(config.minutes * 60.0),
+            desc=f"{config.controller} session",
+            unit="s",
+            file=file,
+            disable=disable,
+            bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total_fmt} s simulated "
+            "[{elapsed}<{remaining}{postfix}]",
+        )
+
+    def __enter__(self) -> SessionProgress:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._bar.close()
+
+    def on_message_received(self, msg: can.Message) -> None:
+        try:
+            if msg.arbitration_id == COB_SIM_CLOCK:
+                t_s = SimClock.decode(COB_SIM_CLOCK, msg.data).t_s
+                if t_s > self._bar.n:
+                    self._bar.update(t_s - self._bar.n)
+            elif msg.arbitration_id == COB_BIS_PROC1:
+                bis = BisProc1.decode(COB_BIS_PROC1, msg.data).bis
+                self._bar.set_postfix_str("BIS --" if bis is None else f"BIS {bis:.1f}")
+        except DecodeError:
+            pass
+
+
 def run_session(config: SessionConfig, argv: Sequence[str] | None = None) -> SessionResult:
     """Run one session into ``config.out`` (see the module docstring).
 
@@ -424,7 +469,10 @@ def run_session(config: SessionConfig, argv: Sequence[str] | None = None) -> Ses
             stack.callback(bus_log.shutdown)
             writer = can.Logger(str(out / "bus.log"))
             stack.callback(writer.stop)
-            notifier = can.Notifier(bus_log, [writer], timeout=0.1)
+            listeners: list[can.Listener] = [writer]
+            if config.progress:
+                listeners.append(stack.enter_context(SessionProgress(config)))
+            notifier = can.Notifier(bus_log, listeners, timeout=0.1)
             stack.callback(notifier.stop)
             bus_args, env = _child_bus(choice, hub)
             try:
