@@ -18,7 +18,8 @@ controller as child processes, a CAN log, and the session folder.
    (the end of the session, or a lost heartbeat); then, and on Ctrl-C / SIGTERM of the session,
    each child gets SIGINT, then SIGTERM, then SIGKILL, ``grace_s`` apart;
 5. stops the logger and the hub, computes the induction metrics
-   (:func:`tiva_hil.metrics.induction_metrics`) into ``metrics.json`` and writes
+   (:func:`tiva_hil.metrics.induction_metrics`) into ``metrics.json``, draws ``session.png``
+   (:mod:`tiva_hil.session_plot`) and writes
    ``session.json`` (command line, configuration, versions, bus, children's exit codes and
    reasons, wall time).
 
@@ -70,6 +71,7 @@ from protocols.errors import DecodeError
 from protocols.frames import BisProc1, SimClock
 from protocols.ids import COB_BIS_PROC1, COB_SIM_CLOCK
 from tiva_hil.metrics import induction_metrics
+from tiva_hil.session_plot import FIGURE_NAME, plot_session
 
 logger = logging.getLogger(__name__)
 
@@ -654,6 +656,20 @@ def _summary_of(path: Path) -> dict[str, Any] | None:
         return None
 
 
+def _figure_title(config: SessionConfig, metrics: dict[str, Any]) -> str:
+    if config.seed is not None:
+        who = f"patient {config.index} of seed {config.seed}"
+    else:
+        c = config.patient or DEFAULT_COVARIATES
+        who = f"{c.age_yr:g} y, {c.height_cm:g} cm, {c.weight_kg:g} kg, {c.sex.value}"
+    title = f"{config.controller.upper()}, {who}"
+    induction = metrics.get("induction") or {}
+    tt, nadir = induction.get("tt_min"), induction.get("bis_nadir")
+    if tt is not None and nadir is not None:
+        title += f": TT {tt:.2f} min, BIS_NADIR {nadir:.1f}"
+    return title
+
+
 def _write_session_files(
     config: SessionConfig,
     result: SessionResult,
@@ -666,6 +682,10 @@ def _write_session_files(
     out = config.out
     metrics = session_metrics(out)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n", encoding="utf-8")
+    try:
+        plot_session(out, _figure_title(config, metrics))
+    except Exception:  # the figure is a convenience: the records and files must still be written
+        logger.exception("session: %s not drawn", FIGURE_NAME)
     children = {}
     for child in (result.controller, result.emulator, *result.gateways):
         if child is None:

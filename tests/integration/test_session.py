@@ -166,6 +166,8 @@ def test_pid_lockstep_session_through_tiva_hil_run(tmp_path: Path) -> None:
     assert_complete_folder(out)
     session = session_json(out)
     assert session["ok"] and session["bus"]["hub_started"]
+    assert "session.png" in session["files"]  # the figure, drawn before session.json
+    assert (out / "session.png").read_bytes().startswith(b"\x89PNG\r\n\x1a\n")
     assert session["command_line"][-4:] == ["--minutes", "2", "--out", str(out)]
     assert session["versions"]["python-can"] and session["versions"]["canopen"]
     assert session["children"]["controller"]["exit_code"] == 0
