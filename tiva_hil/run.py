@@ -34,6 +34,7 @@ from pathlib import Path
 from bridge import cli_args
 from bridge.bus import add_bus_arguments
 from controllers.base import CONTROLLER_NAMES
+from patient_emulator.disturbances import PROFILES
 from tiva_hil.session import SessionConfig, new_session_dir, run_session
 
 #: the controller of the main job: the MMPC (its lockstep session is bit-identical to the
@@ -116,6 +117,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "1 over serial)",
     )
     p.add_argument(
+        "--disturbance",
+        choices=PROFILES,
+        default="null",
+        help="BIS disturbance profile of the emulated patient (default %(default)s: none, as in "
+        "the induction study)",
+    )
+    p.add_argument(
+        "--noise",
+        action="store_true",
+        help="BIS measurement noise on the emulated monitor (off by default, as in the "
+        "induction study)",
+    )
+    p.add_argument(
         "--no-progress",
         action="store_true",
         help="no progress bar (simulated time and BIS, on a terminal only)",
@@ -150,6 +164,7 @@ def _main(args: argparse.Namespace) -> int:
         via=args.via,
         speed=args.speed,
         progress=not args.no_progress,
+        emulator_args=(("--disturbance", args.disturbance) + (("--noise",) if args.noise else ())),
     )
     print(f"tiva-hil run: {args.controller}, {args.minutes:g} min, session folder {out_dir}")
     result = run_session(config, sys.argv)

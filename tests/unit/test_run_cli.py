@@ -1,0 +1,51 @@
+"""``tiva-hil run``'s command line: what reaches the session (the session itself is tested in
+tests/integration/test_session.py)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from tiva_hil import cli
+from tiva_hil import run as run_module
+from tiva_hil.session import SessionConfig, SessionResult
+
+
+def _config(monkeypatch: pytest.MonkeyPatch, tmp_path: Path, *args: str) -> SessionConfig:
+    seen: list[SessionConfig] = []
+
+    def fake_run_session(config: SessionConfig, argv: object = None) -> SessionResult:
+        seen.append(config)
+        return SessionResult(config.out, None, None, False, "not run (test)", ())
+
+    monkeypatch.setattr(run_module, "run_session", fake_run_session)
+    cli.main(["run", "--out", str(tmp_path), *args])
+    (config,) = seen
+    return config
+
+
+def test_noise_and_disturbance_go_to_the_emulator(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    config = _config(monkeypatch, tmp_path, "--noise", "--disturbance", "realistic")
+    assert config.emulator_args == ("--disturbance", "realistic", "--noise")
+    assert config.progress
+
+
+def test_by_default_the_induction_studys_conditions_and_a_progress_bar(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    config = _config(monkeypatch, tmp_path)
+    assert config.emulator_args == ("--disturbance", "null")
+    assert config.progress
+    assert not _config(monkeypatch, tmp_path, "--no-progress").progress
+
+
+def test_an_unknown_disturbance_is_refused(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        _config(monkeypatch, tmp_path, "--disturbance", "earthquake")
+    assert exit_info.value.code == 2
+    assert "--disturbance: invalid choice: 'earthquake'" in capsys.readouterr().err
