@@ -33,6 +33,7 @@ from pathlib import Path
 
 from bridge import cli_args
 from bridge.bus import add_bus_arguments
+from bridge.recording import DEFAULT_CONNECT_URL, check_connect_url
 from controllers.base import CONTROLLER_NAMES
 from patient_emulator.disturbances import PROFILES
 from tiva_hil.session import SessionConfig, new_session_dir, run_session
@@ -130,12 +131,30 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "induction study)",
     )
     p.add_argument(
+        "--connect",
+        nargs="?",
+        const=DEFAULT_CONNECT_URL,
+        default=None,
+        type=_connect_url,
+        metavar="URL",
+        help="also stream both processes live to a rerun viewer already running on this machine "
+        f"(e.g. `rerun --bind 127.0.0.1`; default URL {DEFAULT_CONNECT_URL}); the .rrd files "
+        "are written as well",
+    )
+    p.add_argument(
         "--no-progress",
         action="store_true",
         help="no progress bar (simulated time and BIS, on a terminal only)",
     )
     add_bus_arguments(p)
     p.set_defaults(func=_main)
+
+
+def _connect_url(text: str) -> str:
+    try:
+        return check_connect_url(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _main(args: argparse.Namespace) -> int:
@@ -151,6 +170,7 @@ def _main(args: argparse.Namespace) -> int:
     except OSError as exc:
         print(f"tiva-hil run: error: cannot create the output folder: {exc}", file=sys.stderr)
         return 2
+    live = () if args.connect is None else ("--connect", args.connect)
     config = SessionConfig(
         out=out_dir,
         controller=args.controller,
@@ -164,7 +184,10 @@ def _main(args: argparse.Namespace) -> int:
         via=args.via,
         speed=args.speed,
         progress=not args.no_progress,
-        emulator_args=(("--disturbance", args.disturbance) + (("--noise",) if args.noise else ())),
+        emulator_args=(
+            ("--disturbance", args.disturbance) + (("--noise",) if args.noise else ()) + live
+        ),
+        controller_args=live,
     )
     print(f"tiva-hil run: {args.controller}, {args.minutes:g} min, session folder {out_dir}")
     result = run_session(config, sys.argv)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from bridge.recording import DEFAULT_CONNECT_URL
 from tiva_hil import cli
 from tiva_hil import run as run_module
 from tiva_hil.session import SessionConfig, SessionResult
@@ -49,3 +50,23 @@ def test_an_unknown_disturbance_is_refused(
         _config(monkeypatch, tmp_path, "--disturbance", "earthquake")
     assert exit_info.value.code == 2
     assert "--disturbance: invalid choice: 'earthquake'" in capsys.readouterr().err
+
+
+def test_connect_streams_both_processes_to_a_loopback_viewer(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    config = _config(monkeypatch, tmp_path, "--connect")
+    live = ("--connect", DEFAULT_CONNECT_URL)
+    assert config.controller_args == live
+    assert config.emulator_args[-2:] == live
+    url = "rerun+http://127.0.0.1:9000/proxy"
+    assert _config(monkeypatch, tmp_path, "--connect", url).controller_args == ("--connect", url)
+    assert _config(monkeypatch, tmp_path).controller_args == ()
+
+
+def test_connect_refuses_a_viewer_off_this_machine(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit):
+        _config(monkeypatch, tmp_path, "--connect", "rerun+http://10.0.0.7:9876/proxy")
+    assert "host '10.0.0.7'" in capsys.readouterr().err
