@@ -47,3 +47,13 @@ def patient(text: str) -> Covariates:
         return parse_patient(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def controller_name(text: str) -> str:
+    """A built-in controller (pid, nmpc, mmpc) or a user's ``module:factory``."""
+    from controllers.base import check_controller_name
+
+    try:
+        return check_controller_name(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None

@@ -26,7 +26,9 @@ from __future__ import annotations
 import abc
 import enum
 import functools
+import importlib
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
@@ -215,6 +217,55 @@ class Controller(abc.ABC):
 
 ControllerName = Literal["pid", "nmpc", "mmpc"]
 CONTROLLER_NAMES: tuple[str, ...] = ("pid", "nmpc", "mmpc")
+#: a user's controller where a controller name goes: ``package.module:factory``
+_USER_CONTROLLER = re.compile(r"[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*:[A-Za-z_]\w*")
+
+
+def check_controller_name(name: str) -> str:
+    """``name`` if it is a built-in controller or a user's ``module:factory``.
+
+    Raises
+    ------
+    ValueError
+        Naming what is accepted.
+    """
+    if name in CONTROLLER_NAMES or _USER_CONTROLLER.fullmatch(name):
+        return name
+    raise ValueError(
+        f"controller: {name!r} is neither one of {list(CONTROLLER_NAMES)} nor a user's "
+        "controller as module:factory (e.g. mylab.controllers:make_controller)"
+    )
+
+
+def load_user_controller(
+    ref: str, spec_or_covariates: PatientSpec | Covariates | None
+) -> Controller:
+    """A user's controller: ``ref`` is ``module:factory``; the module is imported (it must be
+    importable, e.g. on PYTHONPATH) and ``factory(spec_or_covariates)`` must return a
+    :class:`Controller` (a subclass that sets ``ts_s`` and ``first_rates`` and fills in
+    ``_step``). The bench then runs it exactly as the built-in ones.
+
+    Raises
+    ------
+    ValueError
+        The module does not import, has no such callable, or the factory returned something
+        else than a :class:`Controller`.
+    """
+    module_name, _, attribute = check_controller_name(ref).partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise ValueError(f"controller: cannot import {module_name!r} of {ref!r}: {exc}") from exc
+    factory = getattr(module, attribute, None)
+    if not callable(factory):
+        raise ValueError(f"controller: module {module_name!r} has no callable {attribute!r}")
+    controller = factory(spec_or_covariates)
+    if not isinstance(controller, Controller):
+        raise ValueError(
+            f"controller: {ref} returned a {type(controller).__name__}, not a "
+            "controllers.base.Controller"
+        )
+    return controller
 
 
 @dataclass(frozen=True)
@@ -315,7 +366,8 @@ def make_controller(
     Parameters
     ----------
     name
-        "pid", "nmpc" or "mmpc".
+        "pid", "nmpc" or "mmpc", or a user's controller as "module:factory"
+        (:func:`load_user_controller`; the other arguments are then not used).
     spec_or_covariates
         The patient (only its covariates and PK model names are used: the internal model is
         the covariate model without the random draw, with the preset's coupling). Ignored by
@@ -349,6 +401,8 @@ def make_controller(
     from controllers.pid import PidController
 
     if name not in CONTROLLER_NAMES:
+        if _USER_CONTROLLER.fullmatch(name):
+            return load_user_controller(name, spec_or_covariates)
         raise ValueError(f"name: unknown controller {name!r}, expected one of {CONTROLLER_NAMES}")
     p = get_preset(preset)
     if name == "pid":

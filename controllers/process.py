@@ -297,7 +297,15 @@ def build_parser() -> argparse.ArgumentParser:
         f"{EXIT_REFUSED} device mismatch (SDO), {EXIT_PEER_LOST} device heartbeat lost, "
         f"{EXIT_INTERRUPTED} SIGINT, {EXIT_TERMINATED} SIGTERM.",
     )
-    parser.add_argument("--controller", choices=CONTROLLER_NAMES, default="pid")
+    parser.add_argument(
+        "--controller",
+        type=cli_args.controller_name,
+        default="pid",
+        metavar="NAME",
+        help=f"one of {', '.join(CONTROLLER_NAMES)}, or your own as module:factory (a callable "
+        "taking the patient spec and returning a controllers.base.Controller; the module must be "
+        "importable, e.g. on PYTHONPATH) (default %(default)s)",
+    )
     parser.add_argument(
         "--preset",
         choices=sorted(CONTROLLER_PRESETS),

@@ -66,9 +66,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--controller",
-        choices=CONTROLLER_NAMES,
+        type=cli_args.controller_name,
         default=DEFAULT_CONTROLLER,
-        help="controller (default %(default)s)",
+        metavar="NAME",
+        help=f"one of {', '.join(CONTROLLER_NAMES)}, or your own as module:factory (see "
+        "tiva-controller --help) (default %(default)s)",
     )
     p.add_argument(
         "--minutes",
