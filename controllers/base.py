@@ -401,8 +401,8 @@ def make_controller(
     from controllers.pid import PidController
 
     if name not in CONTROLLER_NAMES:
-        if _USER_CONTROLLER.fullmatch(name):
-            return load_user_controller(name, spec_or_covariates)
+        if _USER_CONTROLLER.fullmatch(name):  # the internal model's spec, as the MPCs get it
+            return load_user_controller(name, nominal or spec_or_covariates)
         raise ValueError(f"name: unknown controller {name!r}, expected one of {CONTROLLER_NAMES}")
     p = get_preset(preset)
     if name == "pid":

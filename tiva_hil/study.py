@@ -63,7 +63,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from controllers.base import CONTROLLER_NAMES, Fallback, make_controller
+from controllers.base import CONTROLLER_NAMES, Fallback, check_controller_name, make_controller
 from patient_emulator.population import (
     DEFAULT_PRESET,
     LEGACY_MPC_PRESET,
@@ -79,6 +79,13 @@ STUDY_PRESETS: tuple[str, ...] = (DEFAULT_PRESET, LEGACY_STUDY_PRESET)
 SOLVER_METHODS: tuple[str, ...] = ("sqp", "ipopt")
 #: Row labels of the table, as the paper prints them.
 LABELS: dict[str, str] = {"pid": "PID", "nmpc": "NMPC", "mmpc": "MMPC"}
+
+
+def label(controller: str) -> str:
+    """The controller's name in tables and figures (a user's ``module:factory`` as it is)."""
+    return LABELS.get(controller, controller)
+
+
 #: A patient index is written with this many digits in result file names.
 _INDEX_DIGITS = 5
 MAX_PATIENTS = 10**_INDEX_DIGITS
@@ -158,14 +165,21 @@ class StudyConfig:
 
 
 def parse_controllers(text: str) -> tuple[str, ...]:
-    """``"pid,nmpc,mmpc"`` -> the names, in the order given; unknown or repeated names refused."""
-    names = tuple(n.strip().lower() for n in text.split(","))
+    """``"pid,nmpc,mmpc"`` -> the names, in the order given (a user's controller as
+    ``module:factory``, see :func:`controllers.base.load_user_controller`); unknown or repeated
+    names refused."""
+    names = tuple(
+        n.strip().lower() if n.strip().lower() in CONTROLLER_NAMES else n.strip()
+        for n in text.split(",")
+    )
     for n in names:
-        if n not in CONTROLLER_NAMES:
+        try:
+            check_controller_name(n)
+        except ValueError:
             raise StudyError(
                 f"controllers: unknown controller {n!r}, expected a comma-separated subset of "
-                f"{','.join(CONTROLLER_NAMES)}"
-            )
+                f"{','.join(CONTROLLER_NAMES)} or a user's controller as module:factory"
+            ) from None
     if len(set(names)) != len(names):
         raise StudyError(f"controllers: {text!r} names a controller twice")
     return names
@@ -427,7 +441,7 @@ def write_figures(out: Path, by_controller: dict[str, list[PatientResult]]) -> l
         t_min = rs[0].t_s / 60.0
         bis = np.stack([r.bis for r in rs])
         mean, std = bis.mean(axis=0), bis.std(axis=0)
-        (line,) = ax.plot(t_min, mean, label=f"{LABELS[name]} (n = {len(rs)})")
+        (line,) = ax.plot(t_min, mean, label=f"{label(name)} (n = {len(rs)})")
         ax.fill_between(t_min, mean - std, mean + std, color=line.get_color(), alpha=0.2)
     for y, style in ((50.0, "-"), (45.0, ":"), (55.0, ":"), (40.0, "--"), (60.0, "--")):
         ax.axhline(y, color="grey", lw=0.8, ls=style)
@@ -448,7 +462,7 @@ def write_figures(out: Path, by_controller: dict[str, list[PatientResult]]) -> l
         a.axhline(50.0, color="grey", lw=0.8)
         a.axhline(45.0, color="grey", lw=0.8, ls=":")
         a.set(
-            title=f"{LABELS[name]}: patient {r.index}, BIS_NADIR {r.metrics.bis_nadir:.2f}",
+            title=f"{label(name)}: patient {r.index}, BIS_NADIR {r.metrics.bis_nadir:.2f}",
             ylabel="BIS",
             ylim=(0, 100),
         )
@@ -535,7 +549,7 @@ def run_study(
     by_controller = {
         c: [load_result(result_path(out, c, i)) for i in range(n_patients)] for c in controllers
     }
-    table = markdown_table({LABELS[c]: [r.metrics for r in rs] for c, rs in by_controller.items()})
+    table = markdown_table({label(c): [r.metrics for r in rs] for c, rs in by_controller.items()})
     csv_path, table_path = out / "metrics.csv", out / "table.md"
     write_csv(csv_path, [r for rs in by_controller.values() for r in rs])
     table_path.write_text(table)

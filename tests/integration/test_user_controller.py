@@ -110,3 +110,23 @@ def test_a_controller_that_does_not_load_stops_the_session_with_its_reason(
     assert result.returncode != 0
     log = (out / "controller.log").read_text(encoding="utf-8")
     assert "module 'mylab_controllers' has no callable 'missing'" in log
+
+
+def test_a_user_controller_in_the_study_beside_the_pid(user_module: Path, tmp_path: Path) -> None:
+    out = tmp_path / "study"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(user_module), *sys.path])}
+    study = ["study", "--no-progress", "--patients", "3", "--seed", "1", "--jobs", "2"]
+    controllers = ["--controllers", "pid,mylab_controllers:make"]
+    result = subprocess.run(
+        [sys.executable, "-m", "tiva_hil.cli", *study, *controllers, "--out", str(out)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    rows = _rows(out / "metrics.csv")
+    assert sorted({r["controller"] for r in rows}) == ["mylab_controllers:make", "pid"]
+    assert len(rows) == 6
+    table = (out / "table.md").read_text(encoding="utf-8")
+    assert "| mylab_controllers:make |" in table and "| PID |" in table
