@@ -293,14 +293,18 @@ def _check_representable(value: Decimal, field: str) -> None:
 
 
 def format_command_number(value: Decimal, field: str) -> str:
-    """Shortest text of a representable number, as a command argument (``12.5``, ``10``)."""
-    _check_representable(value, field)
-    text = f"{value.normalize():f}"
-    return text
+    """Shortest text of a representable number, as a command argument (``12.5``, ``10``; zero,
+    which only VOL takes, as ``0``)."""
+    if value != 0:
+        _check_representable(value, field)
+    return f"{value.normalize():f}"
 
 
 def format_reply_number(value: Decimal, field: str) -> str:
-    """Fixed 4-digit text with a decimal point, as the pump replies (``12.50``, ``1200.``)."""
+    """Fixed 4-digit text with a decimal point, as the pump replies (``12.50``, ``1200.``; zero,
+    a volume never dispensed or no volume target, as ``0.000``)."""
+    if value == 0:
+        return "0.000"
     _check_representable(value, field)
     decimals = min(NUMBER_MAX_DECIMALS, NUMBER_MAX_DIGITS - _digits_before_point(value))
     text = f"{value:.{decimals}f}"
@@ -688,7 +692,7 @@ class Volume(_CommandBase):
 
     def argument(self) -> str:
         if self.value is not None:
-            return "0" if self.value == 0 else format_command_number(self.value, "volume value")
+            return format_command_number(self.value, "volume value")
         return "" if self.unit is None else str(self.unit)
 
 
@@ -982,8 +986,6 @@ class VolumeData:
         return decode_volume(self.value, self.unit)
 
     def text(self) -> str:
-        if self.value == 0:
-            return f"0.000{self.unit}"
         return format_reply_number(self.value, "volume value") + str(self.unit)
 
     @classmethod
@@ -1024,11 +1026,8 @@ class DispensedData:
         return decode_volume(self.withdrawn, self.unit)
 
     def text(self) -> str:
-        def fmt(value: Decimal, field: str) -> str:
-            return "0.000" if value == 0 else format_reply_number(value, field)
-
-        infused = fmt(self.infused, "infused")
-        withdrawn = fmt(self.withdrawn, "withdrawn")
+        infused = format_reply_number(self.infused, "infused")
+        withdrawn = format_reply_number(self.withdrawn, "withdrawn")
         return f"I{infused}W{withdrawn}{self.unit}"
 
     @classmethod
