@@ -50,7 +50,7 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from types import FrameType, TracebackType
 from typing import Any, Self
@@ -232,11 +232,12 @@ class BufferedSocket:
         """Whether received bytes (or a frame put back by :meth:`unread_frame`) wait."""
         return self._rx_pos < len(self._rx) or self._unread is not None
 
-    def read_frame(self, read_exactly: Any) -> tuple[int, bytearray]:
+    def read_frame(self, read_slowly: Callable[[], tuple[int, bytearray]]) -> tuple[int, bytearray]:
         """The next WebSocket frame as ``(opcode, unmasked payload)``, what python-can-remote's
         ``WebSocket.read_frame`` returns: cut from the buffer at once when it holds the whole
-        frame (short frames, the only ones CAN traffic makes), else read with
-        ``read_exactly(n)`` (python-can-remote's exact reads, which block until n bytes)."""
+        frame (short frames, the only ones CAN traffic makes), else read by ``read_slowly``
+        (python-can-remote's own ``read_frame``, whose exact reads block until they are
+        served from this buffer and the socket)."""
         if self._unread is not None:
             unread, self._unread = self._unread, None
             return unread
@@ -246,17 +247,7 @@ class BufferedSocket:
                 raise WebsocketClosed(1006, "Socket closed unexpectedly")
             self._rx, self._rx_pos = data, 0
         frame = self.take_frame()
-        if frame is not None:
-            return frame
-        b1, b2 = read_exactly(2)
-        length = b2 & 0x7F
-        if length == 126:
-            (length,) = struct.unpack(">H", read_exactly(2))
-        elif length == 127:
-            (length,) = struct.unpack(">Q", read_exactly(8))
-        key = read_exactly(4) if b2 & 0x80 else None
-        data = read_exactly(length)
-        return b1 & 0xF, (data if key is None else unmask(data, key))
+        return read_slowly() if frame is None else frame
 
     def take_frame(self) -> tuple[int, bytearray] | None:
         """The next frame if the buffer holds all of it and it is short (< 126 bytes, as
@@ -435,8 +426,8 @@ def buffer_websocket(websocket: Any, writer: bool = False) -> BufferedSocket:
         return bool(wait(timeout))
 
     websocket.wait = buffered_wait
-    read_exactly = websocket._read_exactly
-    websocket.read_frame = lambda: sock.read_frame(read_exactly)
+    read_slowly = websocket.read_frame
+    websocket.read_frame = lambda: sock.read_frame(read_slowly)
     if websocket.mask:
         websocket.send_frame = _masked_sender(websocket)
     return sock
@@ -452,22 +443,23 @@ def unmask(data: bytes | bytearray, key: bytes | bytearray) -> bytearray:
     )
 
 
+def _frame_header(opcode: int, length: int, masked: bool) -> bytearray:
+    """The header of a final WebSocket frame (RFC 6455 section 5.2), without the masking key."""
+    mask = 0x80 if masked else 0
+    if length <= 125:
+        return bytearray((0x80 | opcode, mask | length))
+    if length <= 0xFFFF:
+        return bytearray((0x80 | opcode, mask | 126)) + struct.pack(">H", length)
+    return bytearray((0x80 | opcode, mask | 127)) + struct.pack(">Q", length)
+
+
 def masked_frame(opcode: int, data: bytes | bytearray) -> bytearray:
     """A final client WebSocket frame (masked, RFC 6455 section 5.2): the bytes
     python-can-remote's client writes, with the masking key drawn as it draws it."""
-    length = len(data)
-    frame = bytearray((opcode | 0x80, 0x80))
-    if length <= 125:
-        frame[1] |= length
-    elif length <= 0xFFFF:
-        frame[1] |= 126
-        frame += struct.pack(">H", length)
-    else:
-        frame[1] |= 127
-        frame += struct.pack(">Q", length)
+    frame = _frame_header(opcode, len(data), masked=True)
     key = bytes([random.getrandbits(8) for _ in range(4)])
     frame += key
-    if length:
+    if data:
         frame += unmask(data, key)
     return frame
 
@@ -539,12 +531,7 @@ def _masked_sender(websocket: Any) -> Any:
 
 def server_frame(payload: bytes | bytearray) -> bytes:
     """A final binary WebSocket frame from the hub (unmasked, RFC 6455 section 5.2)."""
-    length = len(payload)
-    if length <= 125:
-        return bytes((0x80 | _WS_BINARY, length)) + payload
-    if length <= 0xFFFF:
-        return bytes((0x80 | _WS_BINARY, 126)) + struct.pack(">H", length) + payload
-    return bytes((0x80 | _WS_BINARY, 127)) + struct.pack(">Q", length) + payload
+    return bytes(_frame_header(_WS_BINARY, len(payload), masked=False) + payload)
 
 
 def _channel_queues(bus: Any) -> list[Any]:

@@ -134,11 +134,11 @@ class PairReader:
             result: bytearray = read_exactly(n)
             return result
 
-        self.read_exactly = counted
+        self.websocket._read_exactly = counted  # type: ignore[method-assign]
         self._threads: list[threading.Thread] = []
 
     def read_frame(self) -> tuple[int, bytearray]:
-        return self.buffered.read_frame(self.read_exactly)
+        return self.buffered.read_frame(self.websocket.read_frame)
 
     def feed(self, *chunks: bytes) -> None:
         """Send ``chunks`` from a thread, each but the first only once the reader has taken
@@ -417,7 +417,7 @@ def test_any_stream_cut_anywhere_reads_as_python_can_remote_reads_it(
     kernel = Kernel([stream[a:b] for a, b in itertools.pairwise(bounds)])
     buffered = BufferedSocket(kernel)  # type: ignore[arg-type]
     websocket = WebSocket(None, BINARY_PROTOCOL, sock=buffered)  # type: ignore[arg-type]
-    assert [buffered.read_frame(websocket._read_exactly) for _ in theirs] == theirs
+    assert [buffered.read_frame(websocket.read_frame) for _ in theirs] == theirs
     assert not buffered.has_data()
 
 
