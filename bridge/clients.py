@@ -244,14 +244,11 @@ class ControllerLink:
         Raises ``can.CanOperationError`` on a bus failure (here, or in the receive thread of
         :meth:`receiving` once the queue is empty).
         """
-        if not self.endpoint.receiving:
-            try:
-                return self._queue.get_nowait()
-            except queue.Empty:
-                pass
-            self.endpoint.poll(timeout_s)  # the handlers fill the queue
+        receiving = self.endpoint.receiving
+        if not receiving and self._queue.empty():
+            self.endpoint.poll(timeout_s)  # in this thread: the handlers fill the queue
         try:
-            return self._queue.get(timeout=timeout_s if self.endpoint.receiving else 0.0)
+            return self._queue.get(block=receiving, timeout=timeout_s)
         except queue.Empty:
             error = self.endpoint.receive_error
             if error is not None:

@@ -389,7 +389,7 @@ def _write_summary(path: Path, outcome: Outcome, args: argparse.Namespace, proc:
         **outcome.details,
         "controller": args.controller,
         "preset": args.preset,
-        "solver": args.solver if args.controller != "pid" else None,
+        "solver": args.solver if args.controller in ("nmpc", "mmpc") else None,
         "node_id": f"0x{NODE_CONTROLLER:02X}",
     }
     if proc is not None:
