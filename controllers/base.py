@@ -217,6 +217,15 @@ class Controller(abc.ABC):
 
 ControllerName = Literal["pid", "nmpc", "mmpc"]
 CONTROLLER_NAMES: tuple[str, ...] = ("pid", "nmpc", "mmpc")
+#: how the paper names the built-in controllers (tables, figures)
+CONTROLLER_LABELS: dict[str, str] = {"pid": "PID", "nmpc": "NMPC", "mmpc": "MMPC"}
+
+
+def controller_label(name: str) -> str:
+    """The controller's name in tables and figures (a user's ``module:factory`` as it is)."""
+    return CONTROLLER_LABELS.get(name, name)
+
+
 #: a user's controller where a controller name goes: ``package.module:factory``
 _USER_CONTROLLER = re.compile(r"[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*:[A-Za-z_]\w*")
 

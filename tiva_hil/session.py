@@ -63,6 +63,7 @@ import can
 from bridge.bus import BusChoice, open_bus, resolve_bus
 from bridge.gateway import READY_LINE as GATEWAY_READY_LINE
 from bridge.hub import HubProcess, bus_environment
+from controllers.base import controller_label
 from controllers.process import READY_LINE as CONTROLLER_READY_LINE
 from patient_emulator.emulator_serial import FACES_FILE as SERIAL_FACES_FILE
 from patient_emulator.emulator_serial import READY_LINE as EMULATOR_READY_LINE
@@ -662,7 +663,7 @@ def _figure_title(config: SessionConfig, metrics: dict[str, Any]) -> str:
     else:
         c = config.patient or DEFAULT_COVARIATES
         who = f"{c.age_yr:g} y, {c.height_cm:g} cm, {c.weight_kg:g} kg, {c.sex.value}"
-    title = f"{config.controller.upper()}, {who}"
+    title = f"{controller_label(config.controller)}, {who}"
     induction = metrics.get("induction") or {}
     tt, nadir = induction.get("tt_min"), induction.get("bis_nadir")
     if tt is not None and nadir is not None:

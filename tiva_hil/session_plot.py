@@ -23,6 +23,14 @@ from pathlib import Path
 EMULATOR_CSV = Path("emulator") / "emulator.csv"
 CONTROLLER_CSV = Path("controller") / "controller_steps.csv"
 FIGURE_NAME = "session.png"
+#: BIS guide lines of every figure: the target 50 (solid), 45..55 (dotted), 40..60 (dashed)
+BIS_GUIDES: tuple[tuple[float, str], ...] = (
+    (50.0, "-"),
+    (45.0, ":"),
+    (55.0, ":"),
+    (40.0, "--"),
+    (60.0, "--"),
+)
 _THETA = (
     ("theta_c50p_ug_ml", "C50p"),
     ("theta_c50r_ng_ml", "C50r"),
@@ -70,7 +78,7 @@ def plot_session(out: Path, title: str) -> Path | None:
         bis.plot(t_emu, emulator["bis_true"], lw=1.4, color="tab:blue", label="patient (true)")
     if t_ctl and any(not math.isnan(v) for v in controller.get("y_ref", [])):
         bis.plot(t_ctl, controller["y_ref"], lw=1.0, ls="--", color="tab:green", label="reference")
-    for y, style in ((50.0, "-"), (45.0, ":"), (55.0, ":"), (40.0, "--"), (60.0, "--")):
+    for y, style in BIS_GUIDES:
         bis.axhline(y, color="black", lw=0.6, ls=style, alpha=0.5)
     bis.set(ylabel="BIS", ylim=(0, 100), title=title)
     bis.legend(loc="upper right", fontsize="small")

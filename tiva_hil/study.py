@@ -63,7 +63,13 @@ from typing import Any, Literal
 
 import numpy as np
 
-from controllers.base import CONTROLLER_NAMES, Fallback, check_controller_name, make_controller
+from controllers.base import (
+    CONTROLLER_NAMES,
+    Fallback,
+    check_controller_name,
+    controller_label,
+    make_controller,
+)
 from patient_emulator.population import (
     DEFAULT_PRESET,
     LEGACY_MPC_PRESET,
@@ -73,19 +79,11 @@ from patient_emulator.population import (
 )
 from tiva_hil.closed_loop import LinkMode, LoopRecord, LoopSettings, run_closed_loop
 from tiva_hil.metrics import TABLE_COLUMNS, InductionMetrics, markdown_table
+from tiva_hil.session_plot import BIS_GUIDES
 
 LEGACY_STUDY_PRESET = "aubouin2023-legacy"
 STUDY_PRESETS: tuple[str, ...] = (DEFAULT_PRESET, LEGACY_STUDY_PRESET)
 SOLVER_METHODS: tuple[str, ...] = ("sqp", "ipopt")
-#: Row labels of the table, as the paper prints them.
-LABELS: dict[str, str] = {"pid": "PID", "nmpc": "NMPC", "mmpc": "MMPC"}
-
-
-def label(controller: str) -> str:
-    """The controller's name in tables and figures (a user's ``module:factory`` as it is)."""
-    return LABELS.get(controller, controller)
-
-
 #: A patient index is written with this many digits in result file names.
 _INDEX_DIGITS = 5
 MAX_PATIENTS = 10**_INDEX_DIGITS
@@ -168,10 +166,8 @@ def parse_controllers(text: str) -> tuple[str, ...]:
     """``"pid,nmpc,mmpc"`` -> the names, in the order given (a user's controller as
     ``module:factory``, see :func:`controllers.base.load_user_controller`); unknown or repeated
     names refused."""
-    names = tuple(
-        n.strip().lower() if n.strip().lower() in CONTROLLER_NAMES else n.strip()
-        for n in text.split(",")
-    )
+    given = [n.strip() for n in text.split(",")]
+    names = tuple(n.lower() if n.lower() in CONTROLLER_NAMES else n for n in given)
     for n in names:
         try:
             check_controller_name(n)
@@ -441,9 +437,9 @@ def write_figures(out: Path, by_controller: dict[str, list[PatientResult]]) -> l
         t_min = rs[0].t_s / 60.0
         bis = np.stack([r.bis for r in rs])
         mean, std = bis.mean(axis=0), bis.std(axis=0)
-        (line,) = ax.plot(t_min, mean, label=f"{label(name)} (n = {len(rs)})")
+        (line,) = ax.plot(t_min, mean, label=f"{controller_label(name)} (n = {len(rs)})")
         ax.fill_between(t_min, mean - std, mean + std, color=line.get_color(), alpha=0.2)
-    for y, style in ((50.0, "-"), (45.0, ":"), (55.0, ":"), (40.0, "--"), (60.0, "--")):
+    for y, style in BIS_GUIDES:
         ax.axhline(y, color="grey", lw=0.8, ls=style)
     ax.set(xlabel="time (min)", ylabel="BIS", title="BIS, mean ± std over the population")
     ax.set_ylim(0, 100)
@@ -462,7 +458,8 @@ def write_figures(out: Path, by_controller: dict[str, list[PatientResult]]) -> l
         a.axhline(50.0, color="grey", lw=0.8)
         a.axhline(45.0, color="grey", lw=0.8, ls=":")
         a.set(
-            title=f"{label(name)}: patient {r.index}, BIS_NADIR {r.metrics.bis_nadir:.2f}",
+            title=f"{controller_label(name)}: patient {r.index}, "
+            f"BIS_NADIR {r.metrics.bis_nadir:.2f}",
             ylabel="BIS",
             ylim=(0, 100),
         )
@@ -549,7 +546,9 @@ def run_study(
     by_controller = {
         c: [load_result(result_path(out, c, i)) for i in range(n_patients)] for c in controllers
     }
-    table = markdown_table({label(c): [r.metrics for r in rs] for c, rs in by_controller.items()})
+    table = markdown_table(
+        {controller_label(c): [r.metrics for r in rs] for c, rs in by_controller.items()}
+    )
     csv_path, table_path = out / "metrics.csv", out / "table.md"
     write_csv(csv_path, [r for rs in by_controller.values() for r in rs])
     table_path.write_text(table)
