@@ -65,6 +65,8 @@ from bridge.gateway import READY_LINE as GATEWAY_READY_LINE
 from bridge.hub import HubProcess, bus_environment
 from controllers.base import controller_label
 from controllers.process import READY_LINE as CONTROLLER_READY_LINE
+from controllers.process import STEPS_FILE as CONTROLLER_STEPS_NAME
+from patient_emulator.emulator import CSV_NAME as EMULATOR_CSV_NAME
 from patient_emulator.emulator_serial import FACES_FILE as SERIAL_FACES_FILE
 from patient_emulator.emulator_serial import READY_LINE as EMULATOR_READY_LINE
 from patient_emulator.pk import Covariates, Sex
@@ -92,11 +94,12 @@ GRACE_S: Final = 8.0
 READY_TIMEOUT_S: Final = 120.0
 CONTROLLER_MODULE: Final = "controllers.process"
 EMULATOR_MODULE: Final = "patient_emulator.emulator"
-#: the emulator's per-tick record in its folder (W2's ``tiva-emulator --out``)
-EMULATOR_STEPS_FILE: Final = "emulator.csv"
+#: the emulator's per-tick record in its folder (``tiva-emulator --out``)
+EMULATOR_STEPS_FILE: Final = EMULATOR_CSV_NAME
 #: the summaries each child writes in its folder
 SUMMARY_FILES: Final = {"controller": "controller.json", "emulator": "emulator_summary.json"}
-CONTROLLER_STEPS_FILE: Final = "controller_steps.csv"
+#: the controller's per-tick record in its folder (``tiva-controller --out``)
+CONTROLLER_STEPS_FILE: Final = CONTROLLER_STEPS_NAME
 #: how the emulator's devices reach the bus
 VIA: Final = ("can", "serial")
 GATEWAY_MODULE: Final = "bridge.gateway"
@@ -684,7 +687,12 @@ def _write_session_files(
     metrics = session_metrics(out)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n", encoding="utf-8")
     try:
-        plot_session(out, _figure_title(config, metrics))
+        plot_session(
+            out / FIGURE_NAME,
+            out / "emulator" / EMULATOR_STEPS_FILE,
+            out / "controller" / CONTROLLER_STEPS_FILE,
+            _figure_title(config, metrics),
+        )
     except Exception:  # the figure is a convenience: the records and files must still be written
         logger.exception("session: %s not drawn", FIGURE_NAME)
     children = {}

@@ -2,8 +2,8 @@
 
 Panels, against simulated time in minutes:
 
-1. BIS: the patient's true BIS and the monitor's measured BIS (``emulator/emulator.csv``), the
-   controller's reference when it has one (``controller/controller_steps.csv``), the target 50
+1. BIS: the patient's true BIS and the monitor's measured BIS (the emulator's record), the
+   controller's reference when it has one (the controller's record), the target 50
    and the 45..55 and 40..60 bands;
 2. propofol: the controller's command and the pump's delivered mean rate, mg/s;
 3. remifentanil: the same, ug/s;
@@ -20,8 +20,6 @@ import csv
 import math
 from pathlib import Path
 
-EMULATOR_CSV = Path("emulator") / "emulator.csv"
-CONTROLLER_CSV = Path("controller") / "controller_steps.csv"
 FIGURE_NAME = "session.png"
 #: BIS guide lines of every figure: the target 50 (solid), 45..55 (dotted), 40..60 (dashed)
 BIS_GUIDES: tuple[tuple[float, str], ...] = (
@@ -55,10 +53,11 @@ def _columns(path: Path) -> dict[str, list[float]]:
     return columns
 
 
-def plot_session(out: Path, title: str) -> Path | None:
-    """Write ``out/session.png`` (module docstring); its path, or None without records."""
-    emulator = _columns(out / EMULATOR_CSV)
-    controller = _columns(out / CONTROLLER_CSV)
+def plot_session(path: Path, emulator_csv: Path, controller_csv: Path, title: str) -> Path | None:
+    """Draw the figure of the module docstring from the emulator's and the controller's
+    per-tick records into ``path``; ``path``, or None (nothing drawn) without either record."""
+    emulator = _columns(emulator_csv)
+    controller = _columns(controller_csv)
     if not emulator and not controller:
         return None
     import matplotlib
@@ -110,7 +109,6 @@ def plot_session(out: Path, title: str) -> Path | None:
         ax.legend(loc="upper right", fontsize="small")
     axes[-1, 0].set(xlabel="time (min)")
     fig.tight_layout()
-    path = out / FIGURE_NAME
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path

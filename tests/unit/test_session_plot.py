@@ -7,9 +7,15 @@ from pathlib import Path
 
 import matplotlib.image
 
-from tiva_hil.session_plot import CONTROLLER_CSV, EMULATOR_CSV, FIGURE_NAME, plot_session
+from tiva_hil.session_plot import FIGURE_NAME, plot_session
 
 DPI = 110  # as session_plot saves
+EMULATOR_CSV = Path("emulator") / "emulator.csv"
+CONTROLLER_CSV = Path("controller") / "controller_steps.csv"
+
+
+def _plot(out: Path, title: str) -> Path | None:
+    return plot_session(out / FIGURE_NAME, out / EMULATOR_CSV, out / CONTROLLER_CSV, title)
 
 
 def _write(path: Path, rows: list[dict[str, object]]) -> None:
@@ -53,7 +59,7 @@ def test_an_mpc_session_gets_four_panels_a_pid_session_three(tmp_path: Path) -> 
         out = tmp_path / name
         _write(out / EMULATOR_CSV, _emulator(20))
         _write(out / CONTROLLER_CSV, _controller(20, theta))
-        path = plot_session(out, f"{name} session")
+        path = _plot(out, f"{name} session")
         assert path == out / FIGURE_NAME
         height_px, width_px, _ = matplotlib.image.imread(path).shape
         # figsize (9, 10) with the theta panel, (9, 8) without
@@ -62,10 +68,10 @@ def test_an_mpc_session_gets_four_panels_a_pid_session_three(tmp_path: Path) -> 
 
 def test_a_session_cut_short_still_gets_what_it_has(tmp_path: Path) -> None:
     _write(tmp_path / EMULATOR_CSV, _emulator(5))  # the controller never wrote its record
-    path = plot_session(tmp_path, "emulator only")
+    path = _plot(tmp_path, "emulator only")
     assert path is not None and path.exists()
 
 
 def test_no_records_no_figure(tmp_path: Path) -> None:
-    assert plot_session(tmp_path, "nothing") is None
+    assert _plot(tmp_path, "nothing") is None
     assert not (tmp_path / FIGURE_NAME).exists()
