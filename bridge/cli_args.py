@@ -6,9 +6,13 @@ from __future__ import annotations
 import argparse
 import math
 from collections.abc import Callable
+from typing import TypeVar
 
+from controllers.base import check_controller_name
 from patient_emulator.pk import Covariates
 from patient_emulator.spec import parse_patient
+
+T = TypeVar("T")
 
 
 def positive_float(name: str, unit: str = "") -> Callable[[str], float]:
@@ -41,19 +45,20 @@ def integer(name: str, minimum: int = 0) -> Callable[[str], int]:
     return parse
 
 
-def patient(text: str) -> Covariates:
-    """``AGE,HEIGHT,WEIGHT,SEX`` (years, cm, kg, M or F)."""
-    try:
-        return parse_patient(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+def checked(check: Callable[[str], T]) -> Callable[[str], T]:
+    """An argparse type from a check whose ``ValueError`` already names the field, the limit
+    and the value: argparse shows that message."""
+
+    def parse(text: str) -> T:
+        try:
+            return check(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    return parse
 
 
-def controller_name(text: str) -> str:
-    """A built-in controller (pid, nmpc, mmpc) or a user's ``module:factory``."""
-    from controllers.base import check_controller_name
-
-    try:
-        return check_controller_name(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+#: ``AGE,HEIGHT,WEIGHT,SEX`` (years, cm, kg, M or F)
+patient: Callable[[str], Covariates] = checked(parse_patient)
+#: a built-in controller (pid, nmpc, mmpc) or a user's ``module:factory``
+controller_name: Callable[[str], str] = checked(check_controller_name)

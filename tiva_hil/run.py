@@ -137,7 +137,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         nargs="?",
         const=DEFAULT_CONNECT_URL,
         default=None,
-        type=_connect_url,
+        type=cli_args.checked(check_connect_url),
         metavar="URL",
         help="also stream both processes live to a rerun viewer already running on this machine "
         f"(e.g. `rerun --bind 127.0.0.1`; default URL {DEFAULT_CONNECT_URL}); the .rrd files "
@@ -150,13 +150,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     add_bus_arguments(p)
     p.set_defaults(func=_main)
-
-
-def _connect_url(text: str) -> str:
-    try:
-        return check_connect_url(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _main(args: argparse.Namespace) -> int:
