@@ -459,6 +459,11 @@ def test_nesp_lib_in_safe_mode_keeps_the_pump_alive() -> None:
                 assert face.counters.watchdog_timeouts == 0
                 assert face.pump.state is PumpState.INFUSING
             pump.stop(wait_while_running=True)
+            # nesp-lib 2.0.0 reads its safe-mode flag before it takes its port lock: a heartbeat
+            # due while SAF0 is in flight goes out in safe framing after the pump is back in
+            # basic mode, and waits for a safe reply for ever. A 255 s timeout first (safe to
+            # safe, harmless) puts its next heartbeat 127 s away, beyond the switch below.
+            pump.safe_mode_timeout_s = 255
             pump.safe_mode_timeout_s = 0  # back to basic mode; ends its heartbeat thread
             assert not face.safe_mode
         with runner.lock:
