@@ -484,10 +484,14 @@ def test_a_signal_during_a_step_is_handled_after_the_step(
 
 CHILD = textwrap.dedent(
     """
+    import signal
     import sys
     from pathlib import Path
     from bridge.recording import RecordingOptions, SessionRecorder, install_exit_handlers
 
+    # Python's own SIGINT action even when started from a background job, which inherits SIGINT
+    # ignored (and install_exit_handlers rightly leaves an ignored signal ignored)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     rec = SessionRecorder(Path(sys.argv[1]), "controller", RecordingOptions(flush_every_steps=7))
     install_exit_handlers()
     for k in range(1_000_000):
