@@ -5,10 +5,11 @@ kernel that has it (``linux-image-amd64``'s current dependency, fetched with ``a
 download`` and cached), in ``qemu-system-x86_64`` under TCG, with a small busybox initramfs that
 loads the modules (virtio PCI, 9p, CAN, CAN_RAW, vcan) in ``modules.dep`` order. The guest
 mounts this machine's root read-only over 9p and chroots into it (proc, sys, dev, and a tmpfs on
-``/tmp``), so the host's python, virtual environment and can-utils run in the guest. ``vcan0``
-is created and raised before the commands run. Results come back through a second, writable 9p
-export (one JSON file per command, written as soon as it ends); the serial console carries
-markers (``@@tiva-vm``) and is kept in the cache for diagnosis.
+``/tmp``, with this checkout and its virtual environment bound back when they live under the
+host's ``/tmp``), so the host's python, virtual environment and can-utils run in the guest.
+``vcan0`` is created and raised before the commands run. Results come back through a second,
+writable 9p export (one JSON file per command, written as soon as it ends); the serial console
+carries markers (``@@tiva-vm``) and is kept in the cache for diagnosis.
 
 One boot runs several commands (:func:`run_many_in_vm`): boot once per test session. A
 command marked ``background`` starts before the others and runs alongside them (the guest has
@@ -68,6 +69,9 @@ REQUIRED_TOOLS: Final = (QEMU, "cpio", "candump", "cansend")
 VCAN: Final = "vcan0"
 #: mount point of the writable results export inside the guest (under its tmpfs /tmp)
 GUEST_IO_DIR: Final = "/tmp/vm-io"
+#: the host folders under /tmp the guest needs (this checkout, its virtual environment), one a
+#: line in GUEST_IO_DIR: the guest's tmpfs /tmp would hide them, so they are bound back, read-only
+HOST_TMP_FILE: Final = "host-tmp"
 #: console marker prefix written by the guest's init and runner
 MARKER: Final = "@@tiva-vm"
 #: guest memory, MiB, and virtual CPUs (two: a background command runs beside the others)
@@ -409,6 +413,13 @@ mount -t proc proc /mnt/proc && mount -t sysfs sys /mnt/sys && mount -t devtmpfs
   || fail "guest mounts"
 mkdir -p /mnt{GUEST_IO_DIR} && mount -t 9p -o {ninep},rw vmio /mnt{GUEST_IO_DIR} \\
   || fail "mount vmio"
+if [ -f /mnt{GUEST_IO_DIR}/{HOST_TMP_FILE} ]; then
+  mkdir -p /hostroot && mount -t 9p -o {ninep},ro,cache=loose hostroot /hostroot \\
+    || fail "mount hostroot again"
+  while read -r p; do
+    mkdir -p "/mnt$p" && mount -o bind "/hostroot$p" "/mnt$p" || fail "bind $p"
+  done < /mnt{GUEST_IO_DIR}/{HOST_TMP_FILE}
+fi
 if [ -f /mnt{GUEST_IO_DIR}/writable ]; then
   out=$(cat /mnt{GUEST_IO_DIR}/writable)
   mkdir -p "/mnt$out" && mount -t 9p -o {ninep},rw vmout "/mnt$out" || fail "mount $out"
@@ -642,6 +653,11 @@ def run_many_in_vm(
             if not writable.is_dir() or "\n" in str(writable):
                 raise ValueError(f"writable: {writable} is not a folder")
             (io_dir / "writable").write_text(str(writable.resolve()))
+        needed = {Path(__file__).resolve().parents[2], Path(sys.prefix).resolve()}
+        needed |= {Path(c.cwd).resolve() for c in commands}
+        under_tmp = sorted(str(p) for p in needed if p.is_relative_to("/tmp"))
+        if under_tmp:
+            (io_dir / HOST_TMP_FILE).write_text("".join(f"{p}\n" for p in under_tmp))
         runner = [sys.executable, "-S", str(Path(__file__).resolve()), "--guest-run", GUEST_IO_DIR]
         (io_dir / "runner.sh").write_text(f"exec {shlex.join(runner)}\n")
         started_s = time.monotonic()
