@@ -70,7 +70,8 @@ VCAN: Final = "vcan0"
 #: mount point of the writable results export inside the guest (under its tmpfs /tmp)
 GUEST_IO_DIR: Final = "/tmp/vm-io"
 #: the host folders under /tmp the guest needs (this checkout, its virtual environment), one a
-#: line in GUEST_IO_DIR: the guest's tmpfs /tmp would hide them, so they are bound back, read-only
+#: line (often none) in GUEST_IO_DIR: the guest's tmpfs /tmp would hide them, so the init holds
+#: them by a bind before that tmpfs is mounted and binds them back after, read-only
 HOST_TMP_FILE: Final = "host-tmp"
 #: console marker prefix written by the guest's init and runner
 MARKER: Final = "@@tiva-vm"
@@ -407,19 +408,21 @@ fail() {{ echo "{MARKER} fail $*"; poweroff -f; }}
 mount -t proc proc /proc && mount -t sysfs sys /sys && mount -t devtmpfs dev /dev || fail mounts
 for m in {mods}; do insmod /modules/$m || fail "insmod $m"; done
 mount -t 9p -o {ninep},ro,cache=loose hostroot /mnt || fail "mount hostroot"
+mkdir -p /vmio && mount -t 9p -o {ninep},rw vmio /vmio || fail "mount vmio"
+# host folders under /tmp: held by a bind before the guest's tmpfs hides them, bound back after
+i=0
+while read -r p; do
+  i=$((i + 1)); mkdir -p /held/$i && mount -o bind "/mnt$p" /held/$i || fail "hold $p"
+done < /vmio/{HOST_TMP_FILE}
 mount -t proc proc /mnt/proc && mount -t sysfs sys /mnt/sys && mount -t devtmpfs dev /mnt/dev \\
   && mount -t tmpfs -o mode=1777 tmp /mnt/tmp && mkdir -p /mnt/dev/shm \\
   && mount -t tmpfs -o mode=1777 shm /mnt/dev/shm \\
   || fail "guest mounts"
-mkdir -p /mnt{GUEST_IO_DIR} && mount -t 9p -o {ninep},rw vmio /mnt{GUEST_IO_DIR} \\
-  || fail "mount vmio"
-if [ -f /mnt{GUEST_IO_DIR}/{HOST_TMP_FILE} ]; then
-  mkdir -p /hostroot && mount -t 9p -o {ninep},ro,cache=loose hostroot /hostroot \\
-    || fail "mount hostroot again"
-  while read -r p; do
-    mkdir -p "/mnt$p" && mount -o bind "/hostroot$p" "/mnt$p" || fail "bind $p"
-  done < /mnt{GUEST_IO_DIR}/{HOST_TMP_FILE}
-fi
+mkdir -p /mnt{GUEST_IO_DIR} && mount -o bind /vmio /mnt{GUEST_IO_DIR} || fail "bind vmio"
+i=0
+while read -r p; do
+  i=$((i + 1)); mkdir -p "/mnt$p" && mount -o bind /held/$i "/mnt$p" || fail "bind $p"
+done < /vmio/{HOST_TMP_FILE}
 if [ -f /mnt{GUEST_IO_DIR}/writable ]; then
   out=$(cat /mnt{GUEST_IO_DIR}/writable)
   mkdir -p "/mnt$out" && mount -t 9p -o {ninep},rw vmout "/mnt$out" || fail "mount $out"
@@ -656,8 +659,7 @@ def run_many_in_vm(
         needed = {Path(__file__).resolve().parents[2], Path(sys.prefix).resolve()}
         needed |= {Path(c.cwd).resolve() for c in commands}
         under_tmp = sorted(str(p) for p in needed if p.is_relative_to("/tmp"))
-        if under_tmp:
-            (io_dir / HOST_TMP_FILE).write_text("".join(f"{p}\n" for p in under_tmp))
+        (io_dir / HOST_TMP_FILE).write_text("".join(f"{p}\n" for p in under_tmp))
         runner = [sys.executable, "-S", str(Path(__file__).resolve()), "--guest-run", GUEST_IO_DIR]
         (io_dir / "runner.sh").write_text(f"exec {shlex.join(runner)}\n")
         started_s = time.monotonic()
