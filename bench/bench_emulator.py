@@ -3,11 +3,12 @@ transport-free tick (the baseline), all measured in this run.
 
 - baseline: ``EmulatorCore.advance`` + the tick's frames encoded + ``record`` per tick, in
   this process (what a tick costs without a bus);
-- virtual: the :class:`~patient_emulator.emulator.Emulator` in a thread on python-can's
+- virtual: the :class:`~bridge.processes.emulator.Emulator` in a thread on python-can's
   ``virtual`` bus, a minimal controller in this thread (KEEPALIVE to both pumps, heartbeat,
   SIM_ACK per tick: no control law, so the figure is the emulator and transport cost);
-- hub: ``tiva-emulator`` as a child process on a hub child process (``bridge.hub.HubProcess``,
-  configured by ``bus_environment``), the same minimal controller in this process: the shape of
+- hub: ``tiva-emulator`` as a child process on a hub child process
+  (``bridge.processes.hub.HubProcess``, configured by ``bus_environment``), the same minimal
+  controller in this process: the shape of
   a bench session.
 
 Clock: time.perf_counter (monotonic), from SIM_CLOCK(0) to SIM_CLOCK(finished). Run:
@@ -28,12 +29,13 @@ import uuid
 import can
 
 from bridge.bus import open_bus
-from bridge.hub import HubProcess, bus_environment
+from bridge.hub import bus_environment
 from bridge.node import Endpoint
-from patient_emulator.emulator import Emulator
+from bridge.processes.emulator import Emulator
+from bridge.processes.hub import HubProcess
 from patient_emulator.emulator_core import EmulatorCore
-from patient_emulator.pk import Covariates, Sex
-from patient_emulator.spec import nominal_spec
+from patient_emulator.models.pk import Covariates, Sex
+from patient_emulator.models.spec import nominal_spec
 from protocols.e2e_p11 import E2ECounter
 from protocols.frames import (
     ClockState,
@@ -151,7 +153,7 @@ def on_hub(n_ticks: int) -> float:
             [
                 sys.executable,
                 "-m",
-                "patient_emulator.emulator",
+                "bridge.processes.emulator",
                 "--out",
                 out,
                 "--minutes",

@@ -5,7 +5,7 @@ Set-up of each case: this process sends frames and an echo peer sends each one b
 identifier plus one.
 
 - baseline: two ``virtual`` buses in this process, the echo in a thread;
-- hub: a hub child process (``python -m bridge.hub``), the echo in another child process,
+- hub: a hub child process (``python -m bridge.processes.hub``), the echo in another child process,
   both clients on python-can's ``remote`` interface through :func:`bridge.bus.open_bus`
   (the shape of a bench session: controller and emulator in separate processes).
 
@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import can
 
 from bridge.bus import open_bus
-from bridge.hub import HubProcess
+from bridge.processes.hub import HubProcess
 
 WARM_UP = 50
 ROUND_TRIPS = 1000

@@ -21,10 +21,11 @@ import time
 
 import numpy as np
 
-from controllers.base import CONTROLLER_PRESETS, DEFAULT_CONTROLLER_PRESET, make_controller
+from controllers.presets import CONTROLLER_PRESETS, DEFAULT_CONTROLLER_PRESET
+from controllers.registry import make_controller
+from patient_emulator.models.pk import Covariates, Sex
+from patient_emulator.models.spec import nominal_spec
 from patient_emulator.patient import Patient
-from patient_emulator.pk import Covariates, Sex
-from patient_emulator.spec import nominal_spec
 
 
 def closed_loop(method: str, steps: int, preset: str) -> dict[str, np.ndarray]:

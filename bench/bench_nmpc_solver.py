@@ -27,9 +27,9 @@ import time
 import numpy as np
 
 from controllers.nmpc_solver import NmpcSolver, NmpcStructure, SolveResult
-from patient_emulator.pd import NOMINAL_PD, bis_from_ce
-from patient_emulator.pk import Covariates, Sex, continuous_matrices, zoh
-from patient_emulator.spec import nominal_spec
+from patient_emulator.models.pd import NOMINAL_PD, bis_from_ce
+from patient_emulator.models.pk import Covariates, Sex, continuous_matrices, zoh
+from patient_emulator.models.spec import nominal_spec
 
 KI = 0.02
 FIRST_INTEGRATOR_STEP = 90

@@ -12,9 +12,9 @@ from collections.abc import Callable
 
 import numpy as np
 
+from patient_emulator.models.pk import CovariateError, Covariates, Sex
+from patient_emulator.models.spec import PatientSpec, nominal_spec
 from patient_emulator.patient import Patient, PatientBatch
-from patient_emulator.pk import CovariateError, Covariates, Sex
-from patient_emulator.spec import PatientSpec, nominal_spec
 
 N_PATIENTS = 500
 

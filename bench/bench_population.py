@@ -13,9 +13,9 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
+from patient_emulator.models.population import LEGACY_PID_PRESET, draw_patient
+from patient_emulator.models.spec import nominal_spec
 from patient_emulator.noise import BisNoise, NoiseConfig, noise_generator
-from patient_emulator.population import LEGACY_PID_PRESET, draw_patient
-from patient_emulator.spec import nominal_spec
 
 
 def _best_seconds(fn: Callable[[], object], repeats: int, number: int) -> float:

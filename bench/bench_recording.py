@@ -29,10 +29,11 @@ from pathlib import Path
 import numpy as np
 
 from bridge.recording import DEFAULT_FLUSH_EVERY_STEPS, RecordingOptions, SessionRecorder
-from controllers.base import Diagnostics, make_controller
+from controllers.base import Diagnostics
+from controllers.registry import make_controller
+from patient_emulator.models.pk import Covariates, Sex
+from patient_emulator.models.spec import nominal_spec
 from patient_emulator.patient import Patient
-from patient_emulator.pk import Covariates, Sex
-from patient_emulator.spec import nominal_spec
 from protocols import PumpState
 
 

@@ -38,9 +38,9 @@ from collections.abc import Callable
 from pathlib import Path
 
 from bridge.bus import open_bus
-from bridge.hub import HubProcess
-from controllers.base import make_controller
-from patient_emulator.spec import nominal_spec
+from bridge.processes.hub import HubProcess
+from controllers.registry import make_controller
+from patient_emulator.models.spec import nominal_spec
 from protocols.frames import ClockState, SimClock
 from tiva_hil.closed_loop import LoopSettings, run_closed_loop
 from tiva_hil.session import DEFAULT_COVARIATES, PROCESSES_FILE, SessionConfig, run_session

@@ -13,8 +13,9 @@ merges the sources key by key in this order):
    ``ws://127.0.0.1:54701/`` (:data:`bridge.hub.DEFAULT_HUB_PORT`). If no hub listens there,
    :func:`open_bus` starts one in a thread of this process and the returned bus owns it: the hub
    stops when that bus shuts down, so the process that opened the bus first must close it last.
-   A session that runs several processes should rather start a :class:`bridge.hub.HubProcess`
-   itself and give every process its ``--interface remote --channel ws://127.0.0.1:PORT/``.
+   A session that runs several processes should rather start a
+   :class:`bridge.processes.hub.HubProcess` itself and give every process its ``--interface remote
+   --channel ws://127.0.0.1:PORT/``.
 
 Bus traffic stays on this machine: a ``remote`` or ``socketcand`` host that is not a loopback
 address, and ``udp_multicast``, are refused before anything is sent.
@@ -255,7 +256,7 @@ class HubBus(RemoteBus):  # type: ignore[misc]
             self._is_shutdown = True  # nothing to shut down; keeps BusABC.__del__ quiet
             raise can.CanInitializationError(
                 f"channel: no hub accepts connections at {channel} ({exc!r}); start one with "
-                "`python -m bridge.hub --port PORT`"
+                "`python -m bridge.processes.hub --port PORT`"
             ) from exc
         self._buffered = buffer_websocket(self.remote_protocol._ws)
 

@@ -73,6 +73,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from protocols.frames import PumpAlarm
+from protocols.session import RRD_FILES
 
 __all__ = [
     "APPLICATION_ID",
@@ -112,11 +113,7 @@ BIS_TARGET_BAND: Final = (40.0, 60.0)
 
 Side = Literal["emulator", "controller", "replay"]
 #: the file each process writes in the session folder
-RRD_FILE_NAMES: Final[dict[str, str]] = {
-    "emulator": "emulator.rrd",
-    "controller": "controller.rrd",
-    "replay": "replay.rrd",
-}
+RRD_FILE_NAMES: Final = RRD_FILES
 _SIDES: Final = tuple(RRD_FILE_NAMES)
 _TEXT_LEVELS: Final = ("TRACE", "DEBUG", "INFO", "WARN", "ERROR", "CRITICAL")
 #: namespace of the recording ids derived from session folders (a fixed, arbitrary UUID)

@@ -28,9 +28,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from patient_emulator.pd import NOMINAL_PD, bis_from_ce
-from patient_emulator.pk import Coupling, Covariates, FloatArray, continuous_matrices, zoh
-from patient_emulator.spec import PatientSpec, nominal_spec
+from patient_emulator.models.pd import NOMINAL_PD, bis_from_ce
+from patient_emulator.models.pk import Coupling, Covariates, FloatArray, continuous_matrices, zoh
+from patient_emulator.models.spec import PatientSpec, nominal_spec
 
 N_STATES = 8
 #: indices of the effect-site concentrations in the 8-state vector
@@ -116,7 +116,7 @@ def internal_model(
 def internal_model_of_nominal(nominal: PatientSpec, ts_s: float = 2.0) -> InternalModel:
     """The internal model of a spec taken as the nominal one: its PK parameters and coupling
     as they are (e.g. ``PatientDraw.nominal`` of the legacy population presets, whose James
-    lean body mass past its peak :func:`patient_emulator.spec.nominal_spec` refuses)."""
+    lean body mass past its peak :func:`patient_emulator.models.spec.nominal_spec` refuses)."""
     ad_p, bd_p = zoh(*continuous_matrices(nominal.pk_propofol, nominal.coupling), ts_s)
     ad_r, bd_r = zoh(*continuous_matrices(nominal.pk_remifentanil, nominal.coupling), ts_s)
     return InternalModel(float(ts_s), nominal.coupling, ad_p, bd_p, ad_r, bd_r)
@@ -151,7 +151,7 @@ def bis_and_jacobian(x: FloatArray, thetas: FloatArray) -> tuple[FloatArray, Flo
     """h(x) (M,) and dBIS/dx (M, 8) at states x (M, 8): analytic, beta = 0.
 
     With beta = 0 only Ce_p and Ce_r enter, through I = Ce_p / C50p + Ce_r / C50r:
-    BIS = E0 - Emax I^gamma / (1 + I^gamma) (the surface of :func:`patient_emulator.pd.
+    BIS = E0 - Emax I^gamma / (1 + I^gamma) (the surface of :func:`patient_emulator.models.pd.
     bis_from_ce`, computed here with its derivative in one pass) and
     dBIS/dI = -Emax gamma I^(gamma - 1) / (1 + I^gamma)^2.
     """

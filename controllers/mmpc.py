@@ -35,12 +35,7 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
-from controllers.base import (
-    Controller,
-    ControllerEvent,
-    EventKind,
-    StepOutput,
-)
+from controllers.base import Controller, ControllerEvent, EventKind, StepOutput
 from controllers.ekf import (
     I_CE_PROPOFOL,
     I_CE_REMIFENTANIL,
@@ -57,8 +52,8 @@ from controllers.nmpc import (
     diagnostics_of,
     hold_output,
 )
-from patient_emulator.pd import NOMINAL_PD, bis_from_ce
-from patient_emulator.pk import FloatArray
+from patient_emulator.models.pd import NOMINAL_PD, bis_from_ce
+from patient_emulator.models.pk import FloatArray
 
 HysteresisRule = Literal["ramp", "constant"]
 

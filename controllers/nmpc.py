@@ -47,8 +47,8 @@ from controllers.base import (
 )
 from controllers.ekf import BatchedEkf, InternalModel, as_thetas
 from controllers.nmpc_solver import NmpcStructure, SolveResult
-from patient_emulator.pd import NOMINAL_PD
-from patient_emulator.pk import FloatArray
+from patient_emulator.models.pd import NOMINAL_PD
+from patient_emulator.models.pk import FloatArray
 
 TS_S = 2.0
 HORIZON = 30

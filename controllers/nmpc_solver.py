@@ -8,7 +8,7 @@ remifentanil ug/s) that minimise
 
 with x = [C1, C2, C3, Ce] of propofol then of remifentanil, A and B the patient's discrete
 (zero-order-hold) PK and BIS the Bouillon surface with beta = 0 and E0 = Emax
-(``patient_emulator.pd``), parametrised by theta = (C50p, C50r, gamma). The horizon is
+(``patient_emulator.models.pd``), parametrised by theta = (C50p, C50r, gamma). The horizon is
 N = Nu (``../shared/reference/paper.md``, section Controllers: quartic cost in the absolute
 input, R = 10^0.6 diag(10, 1)).
 
@@ -61,7 +61,7 @@ import casadi as ca
 import numpy as np
 import numpy.typing as npt
 
-from patient_emulator.pd import NOMINAL_PD
+from patient_emulator.models.pd import NOMINAL_PD
 
 try:
     import fcntl

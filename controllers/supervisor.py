@@ -1,7 +1,7 @@
 """The controller side of one lockstep tick, transport-free: a controller plus its safety
 supervisor (``../shared/PROTOCOL.md`` sections 4 and 5, ``notes/SESSION_CONTRACT.md``).
 
-:class:`ControllerCore` is what both the bus process (:mod:`controllers.process`) and the
+:class:`ControllerCore` is what both the bus process (:mod:`bridge.processes.controller`) and the
 in-process closed loop call: it takes what the controller knows at tick t (:class:`TickInputs`:
 the latest frames received from the pumps and the monitor, as wire values) and returns the
 PUMP_CMD frames and the controller's own EMCY frames of that tick (:class:`TickOutput`), plus one
@@ -279,7 +279,7 @@ class ControllerCore:
     Parameters
     ----------
     controller
-        A fresh controller (:func:`controllers.base.make_controller`).
+        A fresh controller (:func:`controllers.registry.make_controller`).
     propofol, remifentanil
         The two pumps as checked over SDO.
     stale_after_s

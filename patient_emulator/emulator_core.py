@@ -1,6 +1,6 @@
 """The emulator's per-tick logic, transport-free: the patient, two syringe pumps, a BIS monitor.
 
-Both the emulator process (``patient_emulator.emulator``, over CAN) and an in-process loop call
+Both the emulator process (``bridge.processes.emulator``, over CAN) and an in-process loop call
 the same :class:`EmulatorCore`, so the values that cross the bus are exactly what it returns:
 :class:`TickReadings` holds the frame values of :mod:`protocols.frames` (wire integers, E2E
 counter 0; the endpoint stamps the counters), and :meth:`EmulatorCore.apply_command` takes a
@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from patient_emulator.disturbances import PROFILES, compute_disturbance
+from patient_emulator.models.spec import PatientSpec
 from patient_emulator.monitor import BisMonitor, BisSample, MonitorConfig
 from patient_emulator.noise import BisNoise, NoiseConfig
 from patient_emulator.patient import Patient
@@ -47,7 +48,6 @@ from patient_emulator.pump import (
     PumpConfig,
     SyringePump,
 )
-from patient_emulator.spec import PatientSpec
 from protocols.descriptions import DrugCode
 from protocols.frames import (
     NO_VALUE,

@@ -10,8 +10,8 @@ remifentanil; rates are mg/s (propofol) and ug/s (remifentanil).
 
 :class:`Patient` is one patient (scalar API, for the emulator and the controllers);
 :class:`PatientBatch` steps n patients at once with vectorised numpy (the Monte-Carlo study).
-Both discretise with :func:`patient_emulator.pk.zoh` (the batch in one stacked call) and take
-their BIS from :func:`patient_emulator.pd.bis_from_ce`.
+Both discretise with :func:`patient_emulator.models.pk.zoh` (the batch in one stacked call) and take
+their BIS from :func:`patient_emulator.models.pd.bis_from_ce`.
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ from collections.abc import Sequence
 import numpy as np
 import numpy.typing as npt
 
-from patient_emulator.pd import bis_from_ce
-from patient_emulator.pk import (
+from patient_emulator.models.pd import bis_from_ce
+from patient_emulator.models.pk import (
     N_PK_STATES,
     FloatArray,
     PKParameters,
@@ -31,7 +31,7 @@ from patient_emulator.pk import (
     discrete_matrices,
     zoh,
 )
-from patient_emulator.spec import PatientSpec
+from patient_emulator.models.spec import PatientSpec
 
 #: indices of the plasma and effect-site concentrations in a drug's state vector
 I_CP = 0

@@ -99,7 +99,7 @@ import enum
 import math
 from dataclasses import dataclass, field, fields
 
-from patient_emulator.pk import Drug
+from patient_emulator.models.pk import Drug
 from protocols.descriptions import DrugCode
 from protocols.frames import (
     EmcyCode,

@@ -31,10 +31,10 @@ import math
 import sys
 from pathlib import Path
 
-from bridge import cli_args
 from bridge.bus import add_bus_arguments
+from bridge.processes import args as cli_args
 from bridge.recording import DEFAULT_CONNECT_URL, check_connect_url
-from controllers.base import CONTROLLER_NAMES
+from controllers.registry import CONTROLLER_NAMES
 from patient_emulator.disturbances import PROFILES
 from tiva_hil.session import SessionConfig, new_session_dir, run_session
 

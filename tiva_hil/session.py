@@ -4,13 +4,14 @@ controller as child processes, a CAN log, and the session folder.
 :func:`run_session` does, in order:
 
 1. resolves the bus with :func:`bridge.bus.resolve_bus`: with no explicit or configured
-   interface and no usable SocketCAN it starts a :class:`bridge.hub.HubProcess` on 127.0.0.1 and
-   hands its URL to the children through :func:`bridge.hub.bus_environment`; otherwise the
+   interface and no usable SocketCAN it starts a :class:`bridge.processes.hub.HubProcess` on
+   127.0.0.1 and hands its URL to the children through :func:`bridge.hub.bus_environment`; otherwise
+   the
    children get the same ``--interface`` / ``--channel`` as the session;
 2. opens a third bus connection that records every frame with python-can's logger
    (``can.Logger`` -> ``CanutilsLogWriter``: ``bus.log`` in candump ``.log`` format);
-3. starts ``tiva-controller`` (``python -m controllers.process``) and waits for its ``READY``
-   line, then ``tiva-emulator`` (``python -m patient_emulator.emulator``), both with their
+3. starts ``tiva-controller`` (``python -m bridge.processes.controller``) and waits for its
+   ``READY`` line, then ``tiva-emulator`` (``python -m bridge.processes.emulator``), both with their
    records in subfolders ``controller/`` and ``emulator/`` (their rerun recordings
    ``controller.rrd`` and ``emulator.rrd`` in the session folder itself, named after it) and
    their logs in ``controller.log`` / ``emulator.log``; their pids go to ``processes.json``;
@@ -61,20 +62,30 @@ from typing import IO, Any, Final
 import can
 
 from bridge.bus import BusChoice, open_bus, resolve_bus
-from bridge.gateway import READY_LINE as GATEWAY_READY_LINE
-from bridge.hub import HubProcess, bus_environment
-from controllers.base import controller_label
-from controllers.process import READY_LINE as CONTROLLER_READY_LINE
-from controllers.process import STEPS_FILE as CONTROLLER_STEPS_NAME
-from patient_emulator.emulator import CSV_NAME as EMULATOR_CSV_NAME
-from patient_emulator.emulator_serial import FACES_FILE as SERIAL_FACES_FILE
-from patient_emulator.emulator_serial import READY_LINE as EMULATOR_READY_LINE
-from patient_emulator.pk import Covariates, Sex
+from bridge.hub import bus_environment
+from bridge.processes.hub import HubProcess
+from controllers.registry import controller_label
+from patient_emulator.models.pk import Covariates, Sex
 from protocols.errors import DecodeError
 from protocols.frames import BisProc1, SimClock
 from protocols.ids import COB_BIS_PROC1, COB_SIM_CLOCK
+from protocols.session import (
+    BUS_LOG,
+    CONTROLLER_DIR,
+    CONTROLLER_STEPS_FILE,
+    CONTROLLER_SUMMARY_FILE,
+    EMULATOR_CSV_FILE,
+    EMULATOR_DIR,
+    EMULATOR_SUMMARY_FILE,
+    FIGURE_FILE,
+    METRICS_FILE,
+    PROCESSES_FILE,
+    READY,
+    SERIAL_FACES_FILE,
+    SESSION_FILE,
+)
 from tiva_hil.metrics import induction_metrics
-from tiva_hil.session_plot import FIGURE_NAME, plot_session
+from tiva_hil.session_plot import plot_session
 
 logger = logging.getLogger(__name__)
 
@@ -92,25 +103,22 @@ DEFAULT_COVARIATES: Final = Covariates(age_yr=35.0, height_cm=170.0, weight_kg=7
 GRACE_S: Final = 8.0
 #: how long the controller may take to print READY (an MPC builds its solver first), s
 READY_TIMEOUT_S: Final = 120.0
-CONTROLLER_MODULE: Final = "controllers.process"
-EMULATOR_MODULE: Final = "patient_emulator.emulator"
-#: the emulator's per-tick record in its folder (``tiva-emulator --out``)
-EMULATOR_STEPS_FILE: Final = EMULATOR_CSV_NAME
+CONTROLLER_MODULE: Final = "bridge.processes.controller"
+EMULATOR_MODULE: Final = "bridge.processes.emulator"
 #: the summaries each child writes in its folder
-SUMMARY_FILES: Final = {"controller": "controller.json", "emulator": "emulator_summary.json"}
-#: the controller's per-tick record in its folder (``tiva-controller --out``)
-CONTROLLER_STEPS_FILE: Final = CONTROLLER_STEPS_NAME
+SUMMARY_FILES: Final = {
+    CONTROLLER_DIR: CONTROLLER_SUMMARY_FILE,
+    EMULATOR_DIR: EMULATOR_SUMMARY_FILE,
+}
 #: how the emulator's devices reach the bus
 VIA: Final = ("can", "serial")
-GATEWAY_MODULE: Final = "bridge.gateway"
+GATEWAY_MODULE: Final = "bridge.processes.gateway"
 #: the pumps' deadman (cmd_timeout, controller heartbeat), ms (PROTOCOL.md 4.4); a serial
 #: session faster than real time scales it by its speed, so that it stays 3 s of wall time:
 #: what holds up a loaded host (and the hub between the processes) is wall time
 DEADMAN_MS: Final = 3000
 #: how long the emulator and a gateway may take to print READY (ptys, serial start-up), s
 SERIAL_READY_TIMEOUT_S: Final = 30.0
-#: the pids of the session's processes, written once they are started
-PROCESSES_FILE: Final = "processes.json"
 _VERSIONED: Final = ("tiva-hil", "python-can", "python-can-remote", "canopen", "cantools")
 _VERSIONED_MORE: Final = ("autosar-e2e", "casadi", "numpy", "scipy")
 
@@ -370,14 +378,14 @@ def session_metrics(out: Path) -> dict[str, Any]:
 
     The controller's sampling time is read from its record (the spacing of its steps).
     """
-    steps = out / "controller" / CONTROLLER_STEPS_FILE
+    steps = out / CONTROLLER_DIR / CONTROLLER_STEPS_FILE
     if not steps.exists():
         return {"error": f"{steps} is missing"}
     rows = [r for r in _read_rows(steps) if r["controller_ran"] == "True"]
     if len(rows) < 2:
         return {"error": f"{steps}: fewer than 2 controller steps"}
     ts_s = float(rows[1]["t_s"]) - float(rows[0]["t_s"])
-    emulator_steps = out / "emulator" / EMULATOR_STEPS_FILE
+    emulator_steps = out / EMULATOR_DIR / EMULATOR_CSV_FILE
     source = "controller_steps.csv: bis (the BIS the controller received)"
     bis_at: dict[str, float] = {}
     if emulator_steps.exists():
@@ -473,7 +481,7 @@ def run_session(config: SessionConfig, argv: Sequence[str] | None = None) -> Ses
             else:
                 bus_log = open_bus(config.interface, config.channel, bitrate=config.bitrate)
             stack.callback(bus_log.shutdown)
-            writer = can.Logger(str(out / "bus.log"))
+            writer = can.Logger(str(out / BUS_LOG))
             stack.callback(writer.stop)
             listeners: list[can.Listener] = [writer]
             if config.progress:
@@ -485,16 +493,16 @@ def run_session(config: SessionConfig, argv: Sequence[str] | None = None) -> Ses
                 if config.via == "serial":
                     emulator = _start_serial_devices(config, bus_args, env, gateways)
                 controller = _Child(
-                    "controller",
+                    CONTROLLER_DIR,
                     _controller_command(config, bus_args),
                     env,
                     out / "controller.log",
-                    ready_line=CONTROLLER_READY_LINE,
+                    ready_line=READY,
                 )
                 controller.wait_ready(READY_TIMEOUT_S)
                 if interrupt.signum is None and emulator is None:
                     emulator = _Child(
-                        "emulator", _emulator_command(config, bus_args), env, out / "emulator.log"
+                        EMULATOR_DIR, _emulator_command(config, bus_args), env, out / "emulator.log"
                     )
                 _write_processes(out, hub, controller, emulator)
                 interrupted = _supervise(controller, emulator, interrupt, config.grace_s)
@@ -531,7 +539,7 @@ def _controller_command(config: SessionConfig, bus_args: list[str]) -> list[str]
         "--remifentanil-ug-ml",
         str(config.remifentanil_ug_ml),
         "--out",
-        str(config.out / "controller"),
+        str(config.out / CONTROLLER_DIR),
         "--recording-dir",
         str(config.out),
         *bus_args,
@@ -553,7 +561,7 @@ def _emulator_command(config: SessionConfig, bus_args: list[str]) -> list[str]:
         "--minutes",
         f"{config.minutes:g}",
         "--out",
-        str(config.out / "emulator"),
+        str(config.out / EMULATOR_DIR),
         "--recording-dir",
         str(config.out),
         *timing,
@@ -607,13 +615,13 @@ def _start_serial_devices(
         _emulator_command(config, bus_args),
         env,
         config.out / "emulator.log",
-        ready_line=EMULATOR_READY_LINE,
+        ready_line=READY,
     )
     emulator.wait_ready(SERIAL_READY_TIMEOUT_S)
-    ports = json.loads((config.out / "emulator" / SERIAL_FACES_FILE).read_text(encoding="utf-8"))
+    ports = json.loads((config.out / EMULATOR_DIR / SERIAL_FACES_FILE).read_text(encoding="utf-8"))
     for name, command in _gateway_commands(config, ports, bus_args).items():
         log = config.out / f"{name}.log"
-        gateways.append(_Child(name, command, env, log, ready_line=GATEWAY_READY_LINE))
+        gateways.append(_Child(name, command, env, log, ready_line=READY))
     for gateway in gateways:  # started together, each waited for
         gateway.wait_ready(SERIAL_READY_TIMEOUT_S)
     return emulator
@@ -685,16 +693,16 @@ def _write_session_files(
 ) -> None:
     out = config.out
     metrics = session_metrics(out)
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n", encoding="utf-8")
+    (out / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + "\n", encoding="utf-8")
     try:
         plot_session(
-            out / FIGURE_NAME,
-            out / "emulator" / EMULATOR_STEPS_FILE,
-            out / "controller" / CONTROLLER_STEPS_FILE,
+            out / FIGURE_FILE,
+            out / EMULATOR_DIR / EMULATOR_CSV_FILE,
+            out / CONTROLLER_DIR / CONTROLLER_STEPS_FILE,
             _figure_title(config, metrics),
         )
     except Exception:  # the figure is a convenience: the records and files must still be written
-        logger.exception("session: %s not drawn", FIGURE_NAME)
+        logger.exception("session: %s not drawn", FIGURE_FILE)
     children = {}
     for child in (result.controller, result.emulator, *result.gateways):
         if child is None:
@@ -738,6 +746,6 @@ def _write_session_files(
         "versions": _versions(),
         "files": sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file()),
     }
-    (out / "session.json").write_text(
+    (out / SESSION_FILE).write_text(
         json.dumps(session, indent=2, default=str) + "\n", encoding="utf-8"
     )

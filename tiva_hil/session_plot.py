@@ -20,7 +20,6 @@ import csv
 import math
 from pathlib import Path
 
-FIGURE_NAME = "session.png"
 #: BIS guide lines of every figure: the target 50 (solid), 45..55 (dotted), 40..60 (dashed)
 BIS_GUIDES: tuple[tuple[float, str], ...] = (
     (50.0, "-"),

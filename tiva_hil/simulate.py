@@ -19,9 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bridge import cli_args
-from patient_emulator.patient import Patient
-from patient_emulator.pk import (
+from bridge.processes import args as cli_args
+from patient_emulator.models.pk import (
     DEFAULT_PROPOFOL_MODEL,
     DEFAULT_REMIFENTANIL_MODEL,
     PROPOFOL_MODELS,
@@ -29,7 +28,8 @@ from patient_emulator.pk import (
     CovariateError,
     FloatArray,
 )
-from patient_emulator.spec import PatientSpec, nominal_spec
+from patient_emulator.models.spec import PatientSpec, nominal_spec
+from patient_emulator.patient import Patient
 
 INFUSION_COLUMNS: tuple[str, ...] = ("t_s", "propofol_mg_s", "remifentanil_ug_s")
 #: the longest schedule accepted (24 h): beyond it, a unit mistake is more likely than a case

@@ -7,8 +7,8 @@
 
 Presets
     ``default`` (the corrected study): every controller on the SAME patients, drawn by
-    ``patient_emulator.population`` preset ``default`` with the study seed (both sexes, full PK
-    and PD variability, exact PK coupling); controllers with their ``corrected`` preset; the
+    ``patient_emulator.models.population`` preset ``default`` with the study seed (both sexes,
+    full PK and PD variability, exact PK coupling); controllers with their ``corrected`` preset; the
     "devices" link of :mod:`tiva_hil.closed_loop` (pump and monitor models).
     ``aubouin2023-legacy`` (the paper's set-up, for replication only): the PID on the
     PID-study population (``aubouin2023-legacy-pid``), the NMPC and the MMPC on the all-female
@@ -19,7 +19,7 @@ Presets
 Work
     One task per (controller, patient), run by ``--jobs`` processes (``concurrent.futures``;
     ``--jobs 1`` runs in this process). Each process builds each NLP solver once
-    (``controllers.base.shared_solver``; the compiled library is cached on disk and compiled in
+    (``controllers.registry.shared_solver``; the compiled library is cached on disk and compiled in
     the parent before the workers start) and reuses it for all its patients.
 
 Resumable
@@ -63,14 +63,14 @@ from typing import Any, Literal
 
 import numpy as np
 
-from controllers.base import (
+from controllers.base import Fallback
+from controllers.registry import (
     CONTROLLER_NAMES,
-    Fallback,
     check_controller_name,
     controller_label,
     make_controller,
 )
-from patient_emulator.population import (
+from patient_emulator.models.population import (
     DEFAULT_PRESET,
     LEGACY_MPC_PRESET,
     LEGACY_PID_PRESET,
@@ -164,7 +164,7 @@ class StudyConfig:
 
 def parse_controllers(text: str) -> tuple[str, ...]:
     """``"pid,nmpc,mmpc"`` -> the names, in the order given (a user's controller as
-    ``module:factory``, see :func:`controllers.base.load_user_controller`); unknown or repeated
+    ``module:factory``, see :func:`controllers.registry.load_user_controller`); unknown or repeated
     names refused."""
     given = [n.strip() for n in text.split(",")]
     names = tuple(n.lower() if n.lower() in CONTROLLER_NAMES else n for n in given)

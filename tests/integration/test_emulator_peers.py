@@ -6,7 +6,7 @@
   receivers, a raw python-can bus): the deadman after ``cmd_timeout``, an over-limit SET_RATE,
   three corrupted PUMP_CMD frames, a vanished controller. The emulator runs in lockstep in a
   thread; the test drives the clock by acknowledging ticks, so every assertion names its tick.
-- The emulator as a real process (``tiva-emulator``) on a hub (``bridge.hub.HubProcess``),
+- The emulator as a real process (``tiva-emulator``) on a hub (``bridge.processes.hub.HubProcess``),
   configured by ``bus_environment`` alone: SIGTERM ends it cleanly with a complete CSV; a
   controller that stops answering makes it exit with its own code.
 
@@ -35,11 +35,12 @@ import canopen
 import pytest
 
 from bridge.bus import open_bus
-from bridge.hub import HubProcess, bus_environment
-from patient_emulator.emulator import ACK_MISSED_COLUMN, CSV_NAME, Emulator, ExitReason
+from bridge.hub import bus_environment
+from bridge.processes.emulator import ACK_MISSED_COLUMN, Emulator, ExitReason
+from bridge.processes.hub import HubProcess
 from patient_emulator.emulator_core import RECORD_FIELDS, EmulatorCore, EmulatorRecord
-from patient_emulator.pk import Covariates, Sex
-from patient_emulator.spec import nominal_spec
+from patient_emulator.models.pk import Covariates, Sex
+from patient_emulator.models.spec import nominal_spec
 from protocols.descriptions import pump_object_dictionary
 from protocols.e2e_p11 import E2ECounter, E2EReceiver
 from protocols.frames import (
@@ -61,6 +62,7 @@ from protocols.frames import (
     decode,
 )
 from protocols.ids import E2E_COB_IDS
+from protocols.session import EMULATOR_CSV_FILE as CSV_NAME
 
 P, R, M = 0x21, 0x22, 0x30
 SPEC = nominal_spec(Covariates(35.0, 170.0, 70.0, Sex.parse("M")))
@@ -470,7 +472,7 @@ def start_emulator(hub: HubProcess, out: Path, *args: str) -> subprocess.Popen[s
         [
             sys.executable,
             "-m",
-            "patient_emulator.emulator",
+            "bridge.processes.emulator",
             "--out",
             str(out),
             "--patient",

@@ -23,7 +23,8 @@ import can
 import pytest
 
 from bridge.bus import open_bus
-from bridge.hub import Hub, HubProcess, HubStartError, bus_environment, is_accepting
+from bridge.hub import Hub, HubStartError, bus_environment, is_accepting
+from bridge.processes.hub import HubProcess
 
 FRAME_COUNT = 1000
 #: generous bound on how long a peer may take (liveness, not speed)
@@ -216,7 +217,7 @@ def test_hub_process_exits_when_its_parent_dies() -> None:
             sys.executable,
             "-c",
             "import os\n"
-            "from bridge.hub import HubProcess\n"
+            "from bridge.processes.hub import HubProcess\n"
             "hub = HubProcess().start()\n"
             "print(hub.pid, hub.port, flush=True)\n"
             "os._exit(0)  # dies without stopping its hub\n",

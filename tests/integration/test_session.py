@@ -26,10 +26,10 @@ import can
 import pytest
 
 from bridge.bus import open_bus
-from bridge.hub import HubProcess
-from controllers.base import make_controller
-from controllers.process import EXIT_PEER_LOST, EXIT_REFUSED
-from patient_emulator.spec import nominal_spec
+from bridge.processes.controller import EXIT_PEER_LOST, EXIT_REFUSED
+from bridge.processes.hub import HubProcess
+from controllers.registry import make_controller
+from patient_emulator.models.spec import nominal_spec
 from protocols.descriptions import load_dbc
 from protocols.frames import Emcy, Nmt, NmtCommand, SimClock
 from tiva_hil.closed_loop import LoopSettings, run_closed_loop
@@ -414,7 +414,7 @@ def test_controller_without_an_emulator_gives_up_after_its_start_timeout(
         [
             sys.executable,
             "-m",
-            "controllers.process",
+            "bridge.processes.controller",
             "--out",
             str(tmp_path),
             *bus,
@@ -446,7 +446,7 @@ def test_a_controller_that_never_gets_ready_still_leaves_session_json(tmp_path: 
 def test_sigterm_stops_the_controller_with_its_records(tmp_path: Path, hub: HubProcess) -> None:
     bus = ["--interface", "remote", "--channel", hub.url]
     process = subprocess.Popen(
-        [sys.executable, "-m", "controllers.process", "--out", str(tmp_path), *bus],
+        [sys.executable, "-m", "bridge.processes.controller", "--out", str(tmp_path), *bus],
         stdin=subprocess.DEVNULL,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,

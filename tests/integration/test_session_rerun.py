@@ -28,12 +28,12 @@ from pathlib import Path
 import pytest
 from rerun.chunk import RrdReader
 
+from bridge.processes.controller import EXIT_INTERRUPTED, EXIT_TERMINATED
+from bridge.processes.emulator import ExitReason
 from bridge.recording import APPLICATION_ID, Paths, pump_paths, session_recording_id
-from controllers.base import make_controller
 from controllers.mmpc import grid_thetas
-from controllers.process import EXIT_INTERRUPTED, EXIT_TERMINATED
-from patient_emulator.emulator import ExitReason
-from patient_emulator.population import draw_patient
+from controllers.registry import make_controller
+from patient_emulator.models.population import draw_patient
 from protocols.frames import PumpAlarm
 from tests.unit._rrd_read import Column, read_recording, scalars, texts, verify
 from tiva_hil.closed_loop import LoopSettings, run_closed_loop

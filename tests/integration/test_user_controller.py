@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from controllers.base import check_controller_name, load_user_controller
-from patient_emulator.spec import nominal_spec
+from controllers.registry import check_controller_name, load_user_controller
+from patient_emulator.models.spec import nominal_spec
 from tiva_hil.session import DEFAULT_COVARIATES
 
 USER_MODULE = '''

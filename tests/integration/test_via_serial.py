@@ -29,8 +29,9 @@ What is compared, and the bound of each:
   quantisation alone is at most 0.05 % above 10 mL/h).
 - Unplugging: the gateway raises the propofol pump's comm-fault (EMCY 0x8130, PUMP_STATUS ALARM
   with Alarms bit3) on the bus within its stated bound
-  (:attr:`bridge.gateway.PumpGateway.comm_fault_bound_s`: one gateway period plus every reply
-  timeout plus a loop wait), checked in simulation time on the bus log (the fault comes before
+  (:attr:`bridge.processes.gateway.PumpGateway.comm_fault_bound_s`: one gateway period plus
+  every reply timeout plus a loop wait), checked in simulation time on the bus log (the fault comes
+  before
   the SIM_CLOCK of that bound), not on a stopwatch.
 """
 
@@ -47,7 +48,7 @@ from typing import Any
 import can
 import pytest
 
-from bridge.gateway import LOOP_S, PERIOD_S
+from bridge.processes.gateway import LOOP_S, PERIOD_S
 from bridge.serial_ne1000 import quantise_rate_ul_h
 from protocols.errors import DecodeError, UnknownCobIdError
 from protocols.frames import Emcy, PumpAlarm, PumpState, PumpStatus, SimClock, decode

@@ -344,9 +344,9 @@ def role_reference(covariates_json: str) -> None:
     """The in-process closed loop (``tiva_hil.closed_loop``) of every session, on the guest's
     CPU (the last bits of libm and numpy's SIMD loops differ between CPUs), as JSON, for the
     nominal patient of ``covariates_json`` (the fields of ``Covariates``, ``sex`` by name)."""
-    from controllers.base import make_controller
-    from patient_emulator.pk import Covariates, Sex
-    from patient_emulator.spec import nominal_spec
+    from controllers.registry import make_controller
+    from patient_emulator.models.pk import Covariates, Sex
+    from patient_emulator.models.spec import nominal_spec
     from tiva_hil.closed_loop import LoopSettings, run_closed_loop
 
     fields = json.loads(covariates_json)
@@ -578,8 +578,8 @@ def vm_commands() -> tuple[VmCommand, ...]:
 
 @pytest.fixture(scope="module")
 def session(vm_run: Callable[[Sequence[VmCommand]], VmSession]) -> VmSession:
-    from controllers.base import make_controller
-    from patient_emulator.spec import nominal_spec
+    from controllers.registry import make_controller
+    from patient_emulator.models.spec import nominal_spec
     from tiva_hil.session import DEFAULT_COVARIATES
 
     # the MMPC's solver library is compiled (or found) in the host's cache, which the guest

@@ -13,8 +13,9 @@ import can
 import canopen
 import pytest
 
-from bridge.clients import ControllerLink, DeviceClients, SdoReadError, TickCompletion
+from bridge.controller_link import ControllerLink, SdoReadError
 from bridge.node import Endpoint, Received
+from controllers.devices import DeviceClients
 from protocols.descriptions import pump_object_dictionary
 from protocols.frames import (
     BisFlags,
@@ -37,6 +38,7 @@ from protocols.frames import (
     SimAck,
     SimClock,
 )
+from protocols.session import TickCompletion
 
 #: liveness bound for a frame to cross the virtual bus (not a speed requirement)
 WAIT_S = 5.0

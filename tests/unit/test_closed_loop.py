@@ -8,17 +8,18 @@ import math
 import numpy as np
 import pytest
 
-from controllers.base import Controller, Diagnostics, Fallback, Rates, StepOutput, make_controller
+from controllers.base import Controller, Diagnostics, Fallback, Rates, StepOutput
+from controllers.registry import make_controller
 from patient_emulator.disturbances import compute_disturbance
-from patient_emulator.monitor import LeadOff
-from patient_emulator.noise import NoiseConfig, noise_generator
-from patient_emulator.patient import Patient
-from patient_emulator.population import (
+from patient_emulator.models.population import (
     LEGACY_MPC_PRESET,
     LEGACY_PID_PRESET,
     draw_patient,
     sample_patient,
 )
+from patient_emulator.monitor import LeadOff
+from patient_emulator.noise import NoiseConfig, noise_generator
+from patient_emulator.patient import Patient
 from protocols.frames import PumpState
 from tiva_hil.closed_loop import ClosedLoop, LoopSettings, run_closed_loop
 from tiva_hil.metrics import induction_metrics

@@ -17,10 +17,10 @@ from controllers.ekf import (
     internal_model,
 )
 from controllers.mmpc import grid_thetas
+from patient_emulator.models.pd import bis_from_ce
+from patient_emulator.models.pk import REFERENCE_MAN, Covariates, Sex
+from patient_emulator.models.spec import nominal_spec
 from patient_emulator.patient import Patient
-from patient_emulator.pd import bis_from_ce
-from patient_emulator.pk import REFERENCE_MAN, Covariates, Sex
-from patient_emulator.spec import nominal_spec
 
 COV = Covariates(age_yr=45.0, height_cm=165.0, weight_kg=60.0, sex=Sex.FEMALE)
 

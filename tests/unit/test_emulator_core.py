@@ -18,12 +18,12 @@ from patient_emulator.emulator_core import (
     EmulatorRecord,
     EmulatorSettings,
 )
+from patient_emulator.models.pk import Covariates, Sex
+from patient_emulator.models.spec import nominal_spec
 from patient_emulator.monitor import MonitorConfig
 from patient_emulator.noise import BisNoise, NoiseConfig, noise_generator
 from patient_emulator.patient import Patient
-from patient_emulator.pk import Covariates, Sex
 from patient_emulator.pump import PROPOFOL_PUMP, CommandResult
-from patient_emulator.spec import nominal_spec
 from protocols.frames import (
     NO_VALUE,
     BisFlags,
@@ -215,7 +215,7 @@ def test_record_columns() -> None:
 def test_same_commands_give_the_in_process_loops_states_bit_for_bit() -> None:
     """The reference in-process loop (tiva_hil.closed_loop, devices link, PID) and the core fed
     with that loop's pump commands give identical states, measurements and deliveries."""
-    from controllers.base import make_controller
+    from controllers.registry import make_controller
     from tiva_hil.closed_loop import LoopSettings, run_closed_loop
 
     loop = run_closed_loop(SPEC, make_controller("pid", SPEC), LoopSettings(duration_s=120.0))

@@ -1,4 +1,4 @@
-"""The serial-to-CAN gateways (bridge.gateway) against the emulated serial devices.
+"""The serial-to-CAN gateways (bridge.processes.gateway) against the emulated serial devices.
 
 A gateway talks to a real pty: an :class:`~patient_emulator.serial_faces.Ne1000Face` (or a
 :class:`~patient_emulator.serial_faces.BisVistaFace`) backed by the emulator's device model and
@@ -25,7 +25,8 @@ from decimal import Decimal
 import can
 import pytest
 
-from bridge.gateway import (
+from bridge.node import Endpoint, Received
+from bridge.processes.gateway import (
     LOOP_S,
     PERIOD_S,
     SIM_CLOCK_LOST_S,
@@ -34,7 +35,6 @@ from bridge.gateway import (
     PumpGateway,
     bis_frames,
 )
-from bridge.node import Endpoint, Received
 from bridge.serial_bis import BisVistaDriver
 from bridge.serial_ne1000 import Ne1000Driver, quantise_rate_ul_h
 from patient_emulator.monitor import BisMonitor, MonitorConfig
@@ -498,7 +498,8 @@ def test_with_sim_clock_a_bis_message_waits_for_the_sim_clock_of_its_tick() -> N
 
 
 def test_command_line_refuses_bad_input_at_the_edge(capsys: pytest.CaptureFixture[str]) -> None:
-    from bridge.gateway import EXIT_SERIAL, main
+    from bridge.processes.gateway import main
+    from protocols.session import GatewayExit
 
     channel = f"test-gateway-{next(_channels)}"
     common = ["--drug", "propofol", "--concentration", "20000"]
@@ -511,5 +512,5 @@ def test_command_line_refuses_bad_input_at_the_edge(capsys: pytest.CaptureFixtur
         main(["pump", "--port", "loop://", "--node", "0x21", *common, "--max-rate-ul-h", "2e7"])
     assert "max_rate" in capsys.readouterr().err
     code = main(["pump", "--port", "/dev/no-such-port", "--node", "0x21", *common])
-    assert code == EXIT_SERIAL
+    assert code == GatewayExit.SERIAL
     assert "cannot open" in capsys.readouterr().err

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from test_nmpc import ScriptedSolver
 
-from controllers.base import EventKind, Fallback, make_controller
+from controllers.base import EventKind, Fallback
 from controllers.ekf import internal_model
 from controllers.mmpc import (
     C50P_GRID,
@@ -29,10 +29,11 @@ from controllers.mmpc import (
 )
 from controllers.nmpc import ReferenceIntegrator
 from controllers.nmpc_solver import NmpcStructure
+from controllers.registry import make_controller
+from patient_emulator.models.pd import BouillonParameters, bis_from_ce
+from patient_emulator.models.pk import Covariates, Sex
+from patient_emulator.models.spec import nominal_spec
 from patient_emulator.patient import Patient
-from patient_emulator.pd import BouillonParameters, bis_from_ce
-from patient_emulator.pk import Covariates, Sex
-from patient_emulator.spec import nominal_spec
 
 COV = Covariates(age_yr=52.0, height_cm=168.0, weight_kg=72.0, sex=Sex.FEMALE)
 

@@ -11,23 +11,17 @@ from typing import Any
 import numpy as np
 import pytest
 
-from controllers.base import (
-    CORRECTED_PRESET,
-    LEGACY_PRESET,
-    EventKind,
-    Fallback,
-    Rates,
-    get_preset,
-    make_controller,
-)
+from controllers.base import EventKind, Fallback, Rates
 from controllers.ekf import BatchedEkf, internal_model
 from controllers.mmpc import MmpcController
 from controllers.nmpc import NmpcController, ReferenceIntegrator
 from controllers.nmpc_solver import NmpcStructure, SolveResult
 from controllers.pid import PidController
+from controllers.presets import CORRECTED_PRESET, LEGACY_PRESET, get_preset
+from controllers.registry import make_controller
+from patient_emulator.models.pk import Covariates, Sex
+from patient_emulator.models.spec import nominal_spec
 from patient_emulator.patient import Patient
-from patient_emulator.pk import Covariates, Sex
-from patient_emulator.spec import nominal_spec
 from tiva_hil.metrics import induction_metrics
 
 COV = Covariates(age_yr=52.0, height_cm=168.0, weight_kg=72.0, sex=Sex.FEMALE)
@@ -203,7 +197,7 @@ def test_presets_and_factory() -> None:
 
 
 def test_factory_builds_the_structures_of_the_paper(monkeypatch: pytest.MonkeyPatch) -> None:
-    import controllers.base as base
+    import controllers.registry as base
 
     seen: list[NmpcStructure] = []
 

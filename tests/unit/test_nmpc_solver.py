@@ -1,7 +1,7 @@
 """The NMPC solver against independent truths.
 
 - An independent numpy implementation of the problem (PK by matrix products, BIS by
-  ``patient_emulator.pd.bis_from_ce``, the cost of paper.md, its gradient by the chain rule,
+  ``patient_emulator.models.pd.bis_from_ce``, the cost of paper.md, its gradient by the chain rule,
   itself checked against central finite differences): the SQP solution satisfies the KKT
   conditions of the box-constrained problem, and its predicted BIS is that simulation.
 - IPOPT at tolerance 1e-10 (a different algorithm, CasADi's own exact derivatives): the SQP
@@ -30,9 +30,9 @@ from controllers.nmpc_solver import (
     NmpcStructure,
     SolveResult,
 )
-from patient_emulator.pd import NOMINAL_PD, bis_from_ce
-from patient_emulator.pk import Covariates, Sex, continuous_matrices, zoh
-from patient_emulator.spec import nominal_spec
+from patient_emulator.models.pd import NOMINAL_PD, bis_from_ce
+from patient_emulator.models.pk import Covariates, Sex, continuous_matrices, zoh
+from patient_emulator.models.spec import nominal_spec
 
 STRUCTURE = NmpcStructure()
 MMPC_STRUCTURE = NmpcStructure(r_weight=(10**0.55 * 10, 10**0.55 * 1), u_max=(6.67, 13.67))

@@ -8,10 +8,10 @@ import math
 import numpy as np
 import pytest
 
+from patient_emulator.models.pd import BouillonParameters
+from patient_emulator.models.pk import REFERENCE_MAN, Covariates, Sex, discrete_matrices
+from patient_emulator.models.spec import PatientSpec, nominal_spec
 from patient_emulator.patient import Patient, PatientBatch
-from patient_emulator.pd import BouillonParameters
-from patient_emulator.pk import REFERENCE_MAN, Covariates, Sex, discrete_matrices
-from patient_emulator.spec import PatientSpec, nominal_spec
 
 NOMINAL = nominal_spec(REFERENCE_MAN)
 

@@ -119,8 +119,8 @@ def test_custom_parameters() -> None:
 
 def test_reproduces_the_published_pid_row_over_the_legacy_population() -> None:
     """paper.md, Table III, PID row: 500 legacy patients, 10 min, every printed digit."""
+    from patient_emulator.models.population import LEGACY_PID_PRESET, sample_population
     from patient_emulator.patient import PatientBatch
-    from patient_emulator.population import LEGACY_PID_PRESET, sample_population
     from tiva_hil.metrics import induction_metrics, markdown_table
 
     specs = sample_population(0, 500, LEGACY_PID_PRESET)

@@ -14,8 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from patient_emulator.patient import Patient, PatientBatch
-from patient_emulator.pk import (
+from patient_emulator.models.pk import (
     ELEVELD_REMI_V2_REF_L,
     PAS_ELEVELD_REMI_V2_REF_L,
     REFERENCE_MAN,
@@ -26,7 +25,8 @@ from patient_emulator.pk import (
     discrete_matrices,
     get_model,
 )
-from patient_emulator.spec import nominal_spec
+from patient_emulator.models.spec import nominal_spec
+from patient_emulator.patient import Patient, PatientBatch
 
 RTOL = 1e-9
 ATOL = 1e-12

@@ -9,8 +9,8 @@ import scipy.integrate
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from patient_emulator.pd import BouillonParameters, bis_from_ce
-from patient_emulator.pk import (
+from patient_emulator.models.pd import BouillonParameters, bis_from_ce
+from patient_emulator.models.pk import (
     PROPOFOL_MODELS,
     REFERENCE_MAN,
     REMIFENTANIL_MODELS,
@@ -23,7 +23,7 @@ from patient_emulator.pk import (
     continuous_matrices,
     discrete_matrices,
 )
-from patient_emulator.spec import nominal_spec
+from patient_emulator.models.spec import nominal_spec
 
 ALL_MODELS: list[PKModel] = [*PROPOFOL_MODELS.values(), *REMIFENTANIL_MODELS.values()]
 MODEL_IDS = [f"{m.drug.value}-{m.name}" for m in ALL_MODELS]

@@ -12,8 +12,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from patient_emulator.pd import BouillonParameters
-from patient_emulator.pk import (
+from patient_emulator.models.pd import BouillonParameters
+from patient_emulator.models.pk import (
     MINTO,
     PK_PARAMETER_NAMES,
     REFERENCE_MAN,
@@ -23,7 +23,7 @@ from patient_emulator.pk import (
     PKParameters,
     Sex,
 )
-from patient_emulator.population import (
+from patient_emulator.models.population import (
     LEGACY_MPC_PRESET,
     LEGACY_PID_PRESET,
     PatientDraw,
@@ -33,7 +33,7 @@ from patient_emulator.population import (
     sample_patient,
     sample_population,
 )
-from patient_emulator.spec import nominal_spec
+from patient_emulator.models.spec import nominal_spec
 
 N_STAT = 4000
 STUDY_SEED = 20231
@@ -161,7 +161,7 @@ def test_reproducible_alone_in_reverse_and_in_a_fresh_process() -> None:
     assert [sample_patient(7, i) for i in reversed(range(12))] == list(reversed(seq))
     assert draw_population(7, 4, first_index=8)[1].spec == seq[9]
     code = (
-        "from patient_emulator.population import sample_patient\n"
+        "from patient_emulator.models.population import sample_patient\n"
         "for i in (11, 3, 0):\n"
         "    print(repr(sample_patient(7, i)))\n"
     )

@@ -11,7 +11,7 @@ from canopen.objectdictionary import ODVariable
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from patient_emulator.pk import Drug
+from patient_emulator.models.pk import Drug
 from patient_emulator.pump import (
     COMM_FAULT,
     DRUG_OF_CODE,

@@ -586,11 +586,11 @@ def test_an_in_process_session_of_the_two_cores(tmp_path: Path) -> None:
     """EmulatorCore and ControllerCore (MMPC) joined tick by tick as the bus joins them, logged
     through the record adapters: the recording holds every tick's record, theta equals the
     MMPC's diagnostics and the criterion of all 45 models is there at every controller step."""
-    from controllers.base import make_controller
+    from controllers.registry import make_controller
     from controllers.supervisor import ControllerCore, PumpObservation, PumpSetup, TickInputs
     from patient_emulator.emulator_core import EmulatorCore
-    from patient_emulator.pk import Covariates, Sex
-    from patient_emulator.spec import nominal_spec
+    from patient_emulator.models.pk import Covariates, Sex
+    from patient_emulator.models.spec import nominal_spec
     from protocols import NmtCommand
     from protocols.descriptions import DrugCode
 

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import matplotlib.image
 
-from tiva_hil.session_plot import FIGURE_NAME, plot_session
+from protocols.session import FIGURE_FILE as FIGURE_NAME
+from tiva_hil.session_plot import plot_session
 
 DPI = 110  # as session_plot saves
 EMULATOR_CSV = Path("emulator") / "emulator.csv"

@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from patient_emulator.models.pk import Covariates, Sex
+from patient_emulator.models.spec import nominal_spec
 from patient_emulator.patient import Patient
-from patient_emulator.pk import Covariates, Sex
-from patient_emulator.spec import nominal_spec
 from tests.conftest import require
 from tiva_hil.cli import main
 from tiva_hil.session import new_session_dir

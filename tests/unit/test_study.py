@@ -13,8 +13,8 @@ import matplotlib.image
 import numpy as np
 import pytest
 
-from controllers.base import make_controller
-from patient_emulator.population import LEGACY_PID_PRESET, draw_patient
+from controllers.registry import make_controller
+from patient_emulator.models.population import LEGACY_PID_PRESET, draw_patient
 from tiva_hil import cli
 from tiva_hil.closed_loop import LoopSettings, run_closed_loop
 from tiva_hil.metrics import InductionMetrics, induction_metrics, markdown_table

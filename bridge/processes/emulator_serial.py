@@ -44,13 +44,13 @@ from patient_emulator.monitor import BisMonitor
 from patient_emulator.serial_faces import BisVistaFace, Ne1000Face
 from protocols.frames import ClockMode, ClockState, SimClock
 from protocols.ids import NODE_BIS_MONITOR, NODE_CONTROLLER
+from protocols.session import READY, EmulatorExit
+from protocols.session import SERIAL_FACES_FILE as FACES_FILE
 
-__all__ = ["FACES_FILE", "READY_LINE", "SerialFacesEmulator"]
+__all__ = ["SerialFacesEmulator"]
 
 logger = logging.getLogger("tiva-emulator")
 
-FACES_FILE = "serial_faces.json"
-READY_LINE = "READY"
 #: longest wait for pty input (a face answers as soon as it has some) or a bus poll, s of wall
 #: time
 _POLL_S = 0.02
@@ -129,7 +129,7 @@ class SerialFacesEmulator:
         text = json.dumps(self.port_paths)
         (out / FACES_FILE).write_text(text + "\n", encoding="utf-8")
         logger.info("serial faces: %s (%s)", text, out / FACES_FILE)
-        print(READY_LINE, flush=True)  # alone on stdout: a reader may wait for it with select
+        print(READY, flush=True)  # alone on stdout: a reader may wait for it with select
 
     def _now(self) -> float:
         if self._wall_t0 is None:
@@ -154,13 +154,12 @@ class SerialFacesEmulator:
         return done()
 
     def run(self) -> int:
-        """Wait for the controller, run every tick; returns the exit code of tiva-emulator
-        (0 end or stopped, 3 controller heartbeat lost, 4 no controller, 1 bus failure)."""
+        """Wait for the controller, run every tick; returns the exit code of tiva-emulator."""
         try:
             return self._run()
         except can.CanError as exc:
             logger.error("the bus failed: %s", exc)
-            return 1
+            return EmulatorExit.BUS_FAILED
         finally:
             for face in (*self.pump_faces.values(), self.monitor_face):
                 face.unplug()
@@ -170,10 +169,10 @@ class SerialFacesEmulator:
         deadline = self._wall() + self.startup_timeout_s
         seen = self._serve(deadline, lambda: ep.heartbeat_state(NODE_CONTROLLER) is not None)
         if self.stop_requested.is_set():
-            return 0
+            return EmulatorExit.OK
         if not seen:
             logger.error("no controller heartbeat within %.1f s", self.startup_timeout_s)
-            return 4
+            return EmulatorExit.NO_CONTROLLER
         self._wall_t0 = self._wall()
         for k in range(self.n_ticks + 1):
             late_s = self._wall() - (self._wall_t0 + k * TICK_S / self.speed)
@@ -197,13 +196,13 @@ class SerialFacesEmulator:
             if NODE_CONTROLLER in ep.lost_heartbeats(t):
                 logger.error("t = %g s: controller heartbeat lost, stopping", t)
                 self._emit()
-                return 3
+                return EmulatorExit.CONTROLLER_LOST
             self._serve(self._wall_t0 + (k + 1) * TICK_S / self.speed, lambda: False)
             self._emit()
             if self.stop_requested.is_set():
-                return 0
+                return EmulatorExit.OK
         ep.send(SimClock(round(self._t * 1000), ClockMode.REAL_TIME, ClockState.FINISHED))
-        return 0
+        return EmulatorExit.OK
 
     def _emit(self) -> None:
         if self.on_record is not None:

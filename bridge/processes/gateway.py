@@ -11,7 +11,7 @@ Pump gateway (:class:`PumpGateway`)
 The CAN side is the emulator's pump: a :class:`patient_emulator.pump.SyringePump` holds the
 node's protocol state (NMT, CmdSeq and repeats, rejections, CmdSeqAck, the deadman on
 ``cmd_timeout`` and on the controller heartbeat of 0x1016:1, EMCY, the fallback policy), and its
-object dictionary is served by :func:`patient_emulator.emulator.add_pump_sdo_server`, the
+object dictionary is served by :func:`bridge.processes.emulator.add_pump_sdo_server`, the
 emulator's own SDO server, with the configuration given on the command line (drug code,
 concentration, syringe, maximum rate, cmd_timeout...). The real pump is made to follow that
 model:
@@ -99,6 +99,7 @@ import can
 
 from bridge.bus import add_bus_arguments, open_bus_from_args
 from bridge.node import Endpoint, Received
+from bridge.processes.pump_sdo import add_pump_sdo_server
 from bridge.serial_bis import BisCommError, BisReading, BisVistaDriver
 from bridge.serial_ne1000 import (
     RUNNING,
@@ -108,7 +109,6 @@ from bridge.serial_ne1000 import (
     Ne1000DriverError,
     quantise_rate_ul_h,
 )
-from patient_emulator.emulator import add_pump_sdo_server
 from patient_emulator.pump import (
     CommandResult,
     ErrorRegister,
@@ -145,12 +145,11 @@ from protocols.ids import (
 )
 from protocols.ne1000 import AlarmCode
 from protocols.ne1000 import PumpStatus as Ne1000Status
+from protocols.session import READY, GatewayExit
 
 __all__ = [
-    "EXIT_SERIAL",
     "LOOP_S",
     "PERIOD_S",
-    "READY_LINE",
     "GatewayClock",
     "MonitorGateway",
     "PumpGateway",
@@ -163,10 +162,6 @@ logger = logging.getLogger("tiva-bridge")
 PERIOD_S = 1.0
 #: longest wait on the bus in the gateway loop, s of wall time
 LOOP_S = 0.05
-#: exit code: the serial device cannot be opened or does not answer at start
-EXIT_SERIAL = 5
-#: printed on stdout once the device answered and the node is booted
-READY_LINE = "READY"
 #: the simulation clock's tick, s (PROTOCOL.md section 6)
 TICK_S = 1.0
 #: without a SIM_CLOCK for this long (gateway s) the gateway's clock runs free again
@@ -909,7 +904,7 @@ def main(argv: list[str] | None = None) -> int:
                     driver.set_diameter(args.diameter_mm)
             except (Ne1000DriverError, ValueError) as exc:
                 print(f"tiva-bridge: error: pump on {args.port}: {exc}", file=sys.stderr)
-                return EXIT_SERIAL
+                return GatewayExit.SERIAL
             logger.info(
                 "pump 0x%02X on %s: comm-fault bound %.3f s (wall)",
                 args.node,
@@ -928,10 +923,10 @@ def main(argv: list[str] | None = None) -> int:
                 )
             except BisCommError as exc:
                 print(f"tiva-bridge: error: monitor on {args.port}: {exc}", file=sys.stderr)
-                return EXIT_SERIAL
+                return GatewayExit.SERIAL
             gateway.start()
         _install_signals(gateway.stop_requested)
-        print(READY_LINE, flush=True)
+        print(READY, flush=True)
         return gateway.run()
     finally:
         bus.shutdown()

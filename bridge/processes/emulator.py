@@ -68,7 +68,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
-import dataclasses
 import enum
 import functools
 import json
@@ -82,14 +81,15 @@ import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from types import FrameType
-from typing import IO, Any
+from typing import IO
 
 import can
 import canopen
 
-from bridge import cli_args
 from bridge.bus import add_bus_arguments, open_bus_from_args
 from bridge.node import BadFrame, Endpoint, Received
+from bridge.processes import args as cli_args
+from bridge.processes.pump_sdo import add_pump_sdo_server
 from bridge.recording import (
     RecordingOptions,
     SessionRecorder,
@@ -106,11 +106,11 @@ from patient_emulator.emulator_core import (
     EmulatorSettings,
     TickReadings,
 )
+from patient_emulator.models.population import DEFAULT_PRESET, PRESETS, sample_patient
+from patient_emulator.models.spec import PatientSpec, nominal_spec, parse_patient
 from patient_emulator.noise import NoiseConfig, noise_generator
-from patient_emulator.population import DEFAULT_PRESET, PRESETS, sample_patient
-from patient_emulator.pump import PumpConfig, PumpError, PumpStateError
-from patient_emulator.spec import PatientSpec, nominal_spec, parse_patient
-from protocols.descriptions import bis_monitor_object_dictionary, pump_object_dictionary
+from patient_emulator.pump import PumpConfig
+from protocols.descriptions import bis_monitor_object_dictionary
 from protocols.frames import (
     ClockMode,
     ClockState,
@@ -130,8 +130,9 @@ from protocols.ids import (
     heartbeat_cob_id,
     pump_cmd_cob_id,
 )
+from protocols.session import EMULATOR_CSV_FILE, EMULATOR_SUMMARY_FILE, EmulatorExit
 
-__all__ = ["Emulator", "ExitReason", "add_pump_sdo_server", "main"]
+__all__ = ["Emulator", "ExitReason", "main"]
 
 logger = logging.getLogger("tiva-emulator")
 
@@ -145,15 +146,6 @@ DEFAULT_CONSUMER_HEARTBEAT_MS = 3000
 _POLL_S = 0.05
 #: CSV column added by the process to the core's record
 ACK_MISSED_COLUMN = "sim_ack_missed"
-CSV_NAME = "emulator.csv"
-SUMMARY_NAME = "emulator_summary.json"
-
-# SDO abort codes (CiA 301)
-_ABORT_VALUE_RANGE = 0x06090030
-_ABORT_DEVICE_STATE = 0x08000022
-# the CiA 301 consumer heartbeat entry (0x1016:1): producer node id << 16 | time in ms
-_OD_CONSUMER_HEARTBEAT = (0x1016, 1)
-_OD_ERROR_REGISTER = 0x1001
 
 
 class ExitReason(enum.Enum):
@@ -171,84 +163,12 @@ class ExitReason(enum.Enum):
 
 
 _EXIT_CODES = {
-    ExitReason.FINISHED: 0,
-    ExitReason.STOPPED: 0,
-    ExitReason.BUS_FAILED: 1,
-    ExitReason.CONTROLLER_LOST: 3,
-    ExitReason.NO_CONTROLLER: 4,
+    ExitReason.FINISHED: EmulatorExit.OK,
+    ExitReason.STOPPED: EmulatorExit.OK,
+    ExitReason.BUS_FAILED: EmulatorExit.BUS_FAILED,
+    ExitReason.CONTROLLER_LOST: EmulatorExit.CONTROLLER_LOST,
+    ExitReason.NO_CONTROLLER: EmulatorExit.NO_CONTROLLER,
 }
-
-
-_PUMP_OD_FIELDS: dict[tuple[int, int], str] = {
-    f.metadata["od"]: f.name
-    for f in dataclasses.fields(PumpConfig)
-    if f.metadata["od"] != _OD_CONSUMER_HEARTBEAT
-}
-
-
-def _config_value(config: PumpConfig, index: int, subindex: int) -> int | None:
-    """The OD value of ``config`` at (index, subindex), None if it is not a config object."""
-    if (index, subindex) == _OD_CONSUMER_HEARTBEAT:
-        return config.consumer_heartbeat_entry
-    name = _PUMP_OD_FIELDS.get((index, subindex))
-    return None if name is None else int(getattr(config, name))
-
-
-def _configured(config: PumpConfig, index: int, subindex: int, value: int) -> PumpConfig | None:
-    """``config`` with the OD write applied (None: not a config object). Raises PumpError."""
-    if (index, subindex) == _OD_CONSUMER_HEARTBEAT:
-        return dataclasses.replace(
-            config, heartbeat_producer_id=(value >> 16) & 0xFF, consumer_heartbeat_ms=value & 0xFFFF
-        )
-    name = _PUMP_OD_FIELDS.get((index, subindex))
-    changes: dict[str, Any] = {} if name is None else {name: value}
-    return dataclasses.replace(config, **changes) if changes else None
-
-
-def add_pump_sdo_server(
-    endpoint: Endpoint,
-    node: int,
-    *,
-    config: Callable[[], PumpConfig],
-    reconfigure: Callable[[PumpConfig], None],
-    error_register: Callable[[], int],
-    serving: Callable[[], bool],
-) -> canopen.LocalNode:
-    """The SDO server of a pump node: the object dictionary of PROTOCOL.md 4.4 tied to a device.
-
-    Reads of 0x2000-0x2006 and 0x1016:1 return ``config()``'s values, 0x1001 ``error_register()``,
-    the other objects the EDS values. A write of a configuration object calls ``reconfigure``
-    with the new configuration; a :class:`PumpStateError` from it aborts the write with
-    0x08000022 (not in the present device state), a :class:`PumpError` (out of range) with
-    0x06090030. Shared by the emulator's pumps and the serial gateway (``bridge.gateway``).
-    """
-    local = endpoint.add_sdo_server(node, pump_object_dictionary(node), serving)
-
-    def read(index: int, subindex: int, od: Any) -> int | None:
-        if index == _OD_ERROR_REGISTER:
-            return error_register()
-        return _config_value(config(), index, subindex)
-
-    def write(index: int, subindex: int, od: Any, data: bytes) -> None:
-        value = int.from_bytes(data, "little")
-        try:
-            new = _configured(config(), index, subindex, value)
-            if new is not None:
-                reconfigure(new)
-        except PumpStateError as exc:
-            logger.warning(
-                "node 0x%02X: SDO write 0x%04X:%d refused: %s", node, index, subindex, exc
-            )
-            raise canopen.SdoAbortedError(_ABORT_DEVICE_STATE) from exc
-        except PumpError as exc:
-            logger.warning(
-                "node 0x%02X: SDO write 0x%04X:%d refused: %s", node, index, subindex, exc
-            )
-            raise canopen.SdoAbortedError(_ABORT_VALUE_RANGE) from exc
-
-    local.add_read_callback(read)
-    local.add_write_callback(write)
-    return local
 
 
 class Emulator:
@@ -658,13 +578,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=Path,
         required=True,
         metavar="DIR",
-        help=f"folder for {CSV_NAME} and {SUMMARY_NAME}",
+        help=f"folder for {EMULATOR_CSV_FILE} and {EMULATOR_SUMMARY_FILE}",
     )
     parser.add_argument(
         "--serial-faces",
         action="store_true",
         help="real time only: the pumps as NE-1000 and the monitor as BIS Vista on ptys "
-        "(patient_emulator.emulator_serial) instead of CAN nodes; tiva-bridge connects them",
+        "(bridge.processes.emulator_serial) instead of CAN nodes; tiva-bridge connects them",
     )
     parser.add_argument(
         "--unplug",
@@ -778,7 +698,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rerun = SessionRecorder(args.recording_dir or args.out, "emulator", recording)
         install_exit_handlers()  # a signal outside the run (its own handlers) closes the file
-        with (args.out / CSV_NAME).open("w", newline="", encoding="utf-8") as stream:
+        with (args.out / EMULATOR_CSV_FILE).open("w", newline="", encoding="utf-8") as stream:
             recorder = CsvRecorder(stream)
             emulator = Emulator(
                 bus,
@@ -792,21 +712,23 @@ def main(argv: list[str] | None = None) -> int:
             )
             with _signals(emulator.stop_requested):
                 reason = emulator.run()
-            logger.info("%s after %d rows (%s)", reason.name, recorder.rows, args.out / CSV_NAME)
+            logger.info(
+                "%s after %d rows (%s)", reason.name, recorder.rows, args.out / EMULATOR_CSV_FILE
+            )
     finally:
         bus.shutdown()
         if rerun is not None:
             rerun.close()
         if emulator is not None:
-            (args.out / SUMMARY_NAME).write_text(
+            (args.out / EMULATOR_SUMMARY_FILE).write_text(
                 json.dumps(emulator.summary(reason), indent=2) + "\n", encoding="utf-8"
             )
     return reason.code
 
 
 def _main_serial_faces(args: argparse.Namespace, core: EmulatorCore, bus: can.BusABC) -> int:
-    """``--serial-faces``: the loop of :mod:`patient_emulator.emulator_serial`."""
-    from patient_emulator.emulator_serial import SerialFacesEmulator
+    """``--serial-faces``: the loop of :mod:`bridge.processes.emulator_serial`."""
+    from bridge.processes.emulator_serial import SerialFacesEmulator
 
     code = ExitReason.BUS_FAILED.code
     emulator: SerialFacesEmulator | None = None
@@ -815,7 +737,7 @@ def _main_serial_faces(args: argparse.Namespace, core: EmulatorCore, bus: can.Bu
         rerun = SessionRecorder(
             args.recording_dir or args.out, "emulator", RecordingOptions.from_args(args)
         )
-        with (args.out / CSV_NAME).open("w", newline="", encoding="utf-8") as stream:
+        with (args.out / EMULATOR_CSV_FILE).open("w", newline="", encoding="utf-8") as stream:
             recorder = CsvRecorder(stream)
             emulator = SerialFacesEmulator(
                 bus,
@@ -832,7 +754,9 @@ def _main_serial_faces(args: argparse.Namespace, core: EmulatorCore, bus: can.Bu
             emulator.announce(args.out)
             with _signals(emulator.stop_requested):
                 code = emulator.run()
-            logger.info("exit %d after %d rows (%s)", code, recorder.rows, args.out / CSV_NAME)
+            logger.info(
+                "exit %d after %d rows (%s)", code, recorder.rows, args.out / EMULATOR_CSV_FILE
+            )
     finally:
         bus.shutdown()
         if rerun is not None:
@@ -845,7 +769,7 @@ def _main_serial_faces(args: argparse.Namespace, core: EmulatorCore, bus: can.Bu
             "slipped_wall_s": None if emulator is None else emulator.slipped_wall_s,
             "last_tick_s": core.t_s,
         }
-        (args.out / SUMMARY_NAME).write_text(json.dumps(summary, indent=2) + "\n", "utf-8")
+        (args.out / EMULATOR_SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n", "utf-8")
     return code
 
 

@@ -6,8 +6,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from patient_emulator.pd import NOMINAL_PD, BouillonParameters
-from patient_emulator.pk import (
+from patient_emulator.models.pd import NOMINAL_PD, BouillonParameters
+from patient_emulator.models.pk import (
     DEFAULT_PROPOFOL_MODEL,
     DEFAULT_REMIFENTANIL_MODEL,
     Coupling,

@@ -8,9 +8,9 @@ import math
 from collections.abc import Callable
 from typing import TypeVar
 
-from controllers.base import check_controller_name
-from patient_emulator.pk import Covariates
-from patient_emulator.spec import parse_patient
+from controllers.registry import check_controller_name
+from patient_emulator.models.pk import Covariates
+from patient_emulator.models.spec import parse_patient
 
 T = TypeVar("T")
 

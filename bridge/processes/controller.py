@@ -9,7 +9,7 @@ full):
   once it has seen it); SIM_CLOCK(t) and the monitor's heartbeat (the tick's last frame in
   lockstep) complete tick t together, in either order (through ``tiva-bridge`` gateways in real
   time they come from different senders and may arrive swapped), each tick once; receiving
-  runs in this thread (:meth:`bridge.clients.ControllerLink.get`), but during the SDO reads;
+  runs in this thread (:meth:`bridge.controller_link.ControllerLink.get`), but during the SDO reads;
 * at the first tick it boots the devices: NMT pre-operational to 0x21, 0x22, 0x30; SDO reads of
   the drug code (0x2000), concentration (0x2001) and maximum rate (0x2003) of both pumps; on a
   drug or concentration that differs from what it was told it logs every mismatch (node, object,
@@ -50,18 +50,14 @@ from typing import Any, Final
 
 import can
 
-from bridge import cli_args
 from bridge.bus import add_bus_arguments, open_bus_from_args
-from bridge.clients import (
-    DEVICE_NODE_IDS,
-    HEARTBEAT_TIMEOUT_S,
-    ControllerLink,
-    DeviceClients,
-    SdoReadError,
-    TickCompletion,
-)
+from bridge.controller_link import HEARTBEAT_TIMEOUT_S, ControllerLink, SdoReadError
+from bridge.processes import args as cli_args
 from bridge.recording import RecordingOptions, SessionRecorder, add_recording_arguments
-from controllers.base import CONTROLLER_NAMES, CONTROLLER_PRESETS, Controller, make_controller
+from controllers.base import Controller
+from controllers.devices import DEVICE_NODE_IDS, DeviceClients
+from controllers.presets import CONTROLLER_PRESETS
+from controllers.registry import CONTROLLER_NAMES, make_controller
 from controllers.supervisor import (
     ControllerCore,
     PumpSetup,
@@ -72,27 +68,29 @@ from controllers.supervisor import (
 from protocols.descriptions import PUMP_DRUGS, DrugCode
 from protocols.frames import ClockMode, ClockState, NmtCommand, SimClock
 from protocols.ids import NODE_CONTROLLER, NODE_PROPOFOL_PUMP, NODE_REMIFENTANIL_PUMP
+from protocols.session import CONTROLLER_EVENTS_FILE as EVENTS_FILE
+from protocols.session import CONTROLLER_STEPS_FILE as STEPS_FILE
+from protocols.session import CONTROLLER_SUMMARY_FILE as SUMMARY_FILE
+from protocols.session import (
+    READY,
+    ControllerExit,
+    TickCompletion,
+)
 
 logger = logging.getLogger("tiva-controller")
 
-EXIT_OK: Final = 0
-EXIT_ERROR: Final = 1
-#: a device's drug code or concentration differs from what the controller was told
-EXIT_REFUSED: Final = 3
-#: a device's heartbeat was lost (the emulator is gone)
-EXIT_PEER_LOST: Final = 4
-EXIT_INTERRUPTED: Final = 130
-EXIT_TERMINATED: Final = 143
+EXIT_OK: Final = ControllerExit.OK
+EXIT_ERROR: Final = ControllerExit.ERROR
+EXIT_REFUSED: Final = ControllerExit.REFUSED
+EXIT_PEER_LOST: Final = ControllerExit.PEER_LOST
+EXIT_INTERRUPTED: Final = ControllerExit.INTERRUPTED
+EXIT_TERMINATED: Final = ControllerExit.TERMINATED
 
 OD_DRUG_CODE: Final = 0x2000
 OD_CONCENTRATION: Final = 0x2001
 OD_MAX_RATE: Final = 0x2003
 #: how long the controller waits for the first SIM_CLOCK, s (monotonic)
 START_TIMEOUT_S: Final = 30.0
-STEPS_FILE: Final = "controller_steps.csv"
-EVENTS_FILE: Final = "controller_events.csv"
-SUMMARY_FILE: Final = "controller.json"
-READY_LINE: Final = "READY"
 _POLL_S: Final = 0.05
 #: heartbeat period before the first SIM_CLOCK, s (wall clock)
 _ANNOUNCE_PERIOD_S: Final = 1.0
@@ -373,8 +371,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _patient_spec(args: argparse.Namespace) -> Any:
-    from patient_emulator.population import draw_patient
-    from patient_emulator.spec import nominal_spec
+    from patient_emulator.models.population import draw_patient
+    from patient_emulator.models.spec import nominal_spec
     from tiva_hil.session import DEFAULT_COVARIATES
 
     if args.seed is not None:
@@ -468,7 +466,7 @@ def main(argv: list[str] | None = None) -> int:
             args.start_timeout_s,
             rerun,
         )
-        print(READY_LINE, flush=True)
+        print(READY, flush=True)
         outcome = proc.run(signals)
     except BootRefusedError as exc:
         outcome = Outcome(EXIT_REFUSED, f"refused to start: {exc}")

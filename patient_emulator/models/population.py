@@ -11,7 +11,7 @@ Presets
     PK parameter of both drugs (V1, V2, V3, Cl1, Cl2, Cl3, ke0; Schnider propofol, Minto
     remifentanil) is multiplied by ``exp(N(0, w))`` with the paper's Table I ``w``
     (:data:`PK_OMEGA`); the rate constants follow from the perturbed volumes and clearances
-    (:class:`~patient_emulator.pk.PKParameters` derives them). C50p, C50r and gamma of the
+    (:class:`~patient_emulator.models.pk.PKParameters` derives them). C50p, C50r and gamma of the
     Bouillon surface are multiplied by ``exp(N(0, w))`` with Table II's ``w`` (:data:`PD_OMEGA`);
     beta = 0 and E0 = Emax = 97.4 are fixed. Coupling ``"exact"``. Note that Table I's propofol
     ``w`` come from the reference simulator's coefficient-of-variation quirk (CV = value x
@@ -24,7 +24,7 @@ Presets
 
     1. covariates: ``age = integers(18, 70)``, ``height = integers(150, 190)``,
        ``weight = integers(50, 100)``, ``sex = integers(0, 2)`` (1 = male, 0 = female); if
-       :meth:`~patient_emulator.pk.PKModel.check` of either PK model refuses them (the James
+       :meth:`~patient_emulator.models.pk.PKModel.check` of either PK model refuses them (the James
        lean-body-mass formula past its peak: heavy, short patients, about 4 % of draws), the four
        are drawn again, in the same order, until both models accept them (the count is recorded
        in :attr:`PatientDraw.covariate_redraws`);
@@ -60,8 +60,8 @@ from types import MappingProxyType
 
 import numpy as np
 
-from patient_emulator.pd import NOMINAL_PD, BouillonParameters
-from patient_emulator.pk import (
+from patient_emulator.models.pd import NOMINAL_PD, BouillonParameters
+from patient_emulator.models.pk import (
     MINTO,
     PK_PARAMETER_NAMES,
     SCHNIDER,
@@ -72,7 +72,7 @@ from patient_emulator.pk import (
     PKParameters,
     Sex,
 )
-from patient_emulator.spec import PatientSpec, nominal_spec
+from patient_emulator.models.spec import PatientSpec, nominal_spec
 
 DEFAULT_PRESET = "default"
 LEGACY_PID_PRESET = "aubouin2023-legacy-pid"

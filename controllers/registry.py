@@ -1,0 +1,187 @@
+"""The controllers by name: the built-in ones, a user's ``module:factory``, the shared solver
+and the factory that builds a controller for one patient."""
+
+from __future__ import annotations
+
+import functools
+import importlib
+import re
+from pathlib import Path
+from typing import Literal
+
+from controllers.base import Controller
+from controllers.ekf import internal_model, internal_model_of_nominal
+from controllers.mmpc import MmpcController
+from controllers.nmpc import (
+    HORIZON,
+    R_WEIGHT_MMPC,
+    R_WEIGHT_NMPC,
+    TS_S,
+    U_MAX,
+    NmpcController,
+    ReferenceIntegrator,
+    Solver,
+)
+from controllers.nmpc_solver import NmpcSolver, NmpcStructure
+from controllers.pid import PidController
+from controllers.presets import DEFAULT_CONTROLLER_PRESET, ControllerPreset, get_preset
+from patient_emulator.models.pk import Covariates
+from patient_emulator.models.spec import PatientSpec
+
+__all__ = [
+    "CONTROLLER_LABELS",
+    "CONTROLLER_NAMES",
+    "ControllerName",
+    "check_controller_name",
+    "controller_label",
+    "load_user_controller",
+    "make_controller",
+    "shared_solver",
+]
+
+ControllerName = Literal["pid", "nmpc", "mmpc"]
+CONTROLLER_NAMES: tuple[str, ...] = ("pid", "nmpc", "mmpc")
+#: how the paper names the built-in controllers (tables, figures)
+CONTROLLER_LABELS: dict[str, str] = {"pid": "PID", "nmpc": "NMPC", "mmpc": "MMPC"}
+
+
+def controller_label(name: str) -> str:
+    """The controller's name in tables and figures (a user's ``module:factory`` as it is)."""
+    return CONTROLLER_LABELS.get(name, name)
+
+
+#: a user's controller where a controller name goes: ``package.module:factory``
+_USER_CONTROLLER = re.compile(r"[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*:[A-Za-z_]\w*")
+
+
+def check_controller_name(name: str) -> str:
+    """``name`` if it is a built-in controller or a user's ``module:factory``.
+
+    Raises
+    ------
+    ValueError
+        Naming what is accepted.
+    """
+    if name in CONTROLLER_NAMES or _USER_CONTROLLER.fullmatch(name):
+        return name
+    raise ValueError(
+        f"controller: {name!r} is neither one of {list(CONTROLLER_NAMES)} nor a user's "
+        "controller as module:factory (e.g. mylab.controllers:make_controller)"
+    )
+
+
+def load_user_controller(
+    ref: str, spec_or_covariates: PatientSpec | Covariates | None
+) -> Controller:
+    """A user's controller: ``ref`` is ``module:factory``; the module is imported (it must be
+    importable, e.g. on PYTHONPATH) and ``factory(spec_or_covariates)`` must return a
+    :class:`Controller` (a subclass that sets ``ts_s`` and ``first_rates`` and fills in
+    ``_step``). The bench then runs it exactly as the built-in ones.
+
+    Raises
+    ------
+    ValueError
+        The module does not import, has no such callable, or the factory returned something
+        else than a :class:`Controller`.
+    """
+    module_name, _, attribute = check_controller_name(ref).partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise ValueError(f"controller: cannot import {module_name!r} of {ref!r}: {exc}") from exc
+    factory = getattr(module, attribute, None)
+    if not callable(factory):
+        raise ValueError(f"controller: module {module_name!r} has no callable {attribute!r}")
+    controller = factory(spec_or_covariates)
+    if not isinstance(controller, Controller):
+        raise ValueError(
+            f"controller: {ref} returned a {type(controller).__name__}, not a "
+            "controllers.base.Controller"
+        )
+    return controller
+
+
+@functools.lru_cache(maxsize=8)
+def shared_solver(
+    structure: NmpcStructure, method: Literal["sqp", "ipopt"] = "sqp", cache_dir: Path | None = None
+) -> NmpcSolver:
+    """One solver per (structure, method, cache folder) per process: a solver keeps no state
+    between solves (the warm start is an argument), so controllers can share it."""
+    return NmpcSolver(structure, method=method, cache_dir=cache_dir)
+
+
+def make_controller(
+    name: ControllerName,
+    spec_or_covariates: PatientSpec | Covariates | None,
+    preset: str | ControllerPreset = DEFAULT_CONTROLLER_PRESET,
+    *,
+    nominal: PatientSpec | None = None,
+    solver: Solver | None = None,
+    solver_method: Literal["sqp", "ipopt"] = "sqp",
+    cache_dir: Path | None = None,
+    first_update_step: int | None = None,
+    initial_index: int | None = None,
+    hysteresis: Literal["ramp", "constant"] | None = None,
+) -> Controller:
+    """Build a controller for one patient.
+
+    Parameters
+    ----------
+    name
+        "pid", "nmpc" or "mmpc", or a user's controller as "module:factory"
+        (:func:`load_user_controller`; the other arguments are then not used).
+    spec_or_covariates
+        The patient (only its covariates and PK model names are used: the internal model is
+        the covariate model without the random draw, with the preset's coupling). Ignored by
+        the PID; may be ``None`` for it, or when ``nominal`` is given.
+    preset
+        "corrected" (default) or "legacy" (the reference code's quirks), see
+        :class:`ControllerPreset`.
+    nominal
+        The internal model's spec, used as it is (e.g. ``PatientDraw.nominal`` of the legacy
+        population presets); its coupling must be the preset's.
+    solver
+        The NLP solver to use (default: :func:`shared_solver` for the controller's structure).
+    solver_method, cache_dir
+        Passed to :class:`controllers.nmpc_solver.NmpcSolver` when ``solver`` is not given.
+    first_update_step, initial_index, hysteresis
+        Override the preset's first integrator update step, the MMPC's initial model and its
+        hysteresis rule.
+    """
+    if name not in CONTROLLER_NAMES:
+        if _USER_CONTROLLER.fullmatch(name):  # the internal model's spec, as the MPCs get it
+            return load_user_controller(name, nominal or spec_or_covariates)
+        raise ValueError(f"name: unknown controller {name!r}, expected one of {CONTROLLER_NAMES}")
+    p = get_preset(preset)
+    if name == "pid":
+        return PidController()
+    if nominal is not None:
+        if nominal.coupling != p.internal_coupling:
+            raise ValueError(
+                f"nominal.coupling: {nominal.coupling!r} differs from the {p.name} preset's "
+                f"internal coupling {p.internal_coupling!r}"
+            )
+        model = internal_model_of_nominal(nominal, TS_S)
+    elif spec_or_covariates is None:
+        raise ValueError(f"spec_or_covariates: the {name} controller needs the patient, got None")
+    else:
+        model = internal_model(spec_or_covariates, TS_S, p.internal_coupling)
+    if name == "nmpc":
+        structure = NmpcStructure(ts_s=TS_S, horizon=HORIZON, r_weight=R_WEIGHT_NMPC, u_max=U_MAX)
+        step = p.nmpc_first_update_step if first_update_step is None else first_update_step
+        return NmpcController(
+            model,
+            solver or shared_solver(structure, solver_method, cache_dir),
+            ReferenceIntegrator(first_update_step=step),
+        )
+    structure = NmpcStructure(
+        ts_s=TS_S, horizon=HORIZON, r_weight=R_WEIGHT_MMPC, u_max=p.mmpc_u_max
+    )
+    step = p.mmpc_first_update_step if first_update_step is None else first_update_step
+    return MmpcController(
+        model,
+        solver or shared_solver(structure, solver_method, cache_dir),
+        ReferenceIntegrator(first_update_step=step),
+        initial_index=p.mmpc_initial_index if initial_index is None else initial_index,
+        hysteresis=p.hysteresis if hysteresis is None else hysteresis,
+    )
