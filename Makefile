@@ -15,10 +15,7 @@ $(STAMP): pyproject.toml
 run: $(STAMP)  ## the main job on the embedded default
 	$(BIN)/tiva-hil run
 
-test: $(STAMP)  ## the whole test suite (as CI runs it)
-	$(BIN)/ruff check .
-	$(BIN)/ruff format --check .
-	$(BIN)/mypy protocols bridge patient_emulator controllers tiva_hil
+test: lint  ## the whole test suite (as CI runs it)
 	$(BIN)/python -m pytest -n 2 -q --ignore=tests/system --deselect tests/integration/test_via_serial.py
 	# the serial chain runs in real time (speed 5), its BIS compared with a lockstep session to
 	# 0.5: alone, so that other tests' load cannot shift its commands in simulated time
@@ -29,10 +26,11 @@ test: $(STAMP)  ## the whole test suite (as CI runs it)
 test-vcan: $(STAMP)  ## the SocketCAN system tests in the QEMU micro-VM (apt-get install qemu-system-x86 busybox-static cpio can-utils)
 	$(BIN)/python -m pytest tests/system -q -m system
 
-lint: $(STAMP)
+lint: $(STAMP)  ## ruff, mypy and the import contracts of the layers
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy protocols bridge patient_emulator controllers tiva_hil
+	$(BIN)/lint-imports --no-logo
 
 bench: $(STAMP)
 	for f in bench/bench_*.py; do $(BIN)/python $$f || exit 1; done

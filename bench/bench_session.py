@@ -40,10 +40,10 @@ from pathlib import Path
 from bridge.bus import open_bus
 from bridge.processes.hub import HubProcess
 from controllers.registry import make_controller
-from patient_emulator.models.spec import nominal_spec
+from patient_emulator.models.spec import DEFAULT_COVARIATES, nominal_spec
 from protocols.frames import ClockState, SimClock
 from tiva_hil.closed_loop import LoopSettings, run_closed_loop
-from tiva_hil.session import DEFAULT_COVARIATES, PROCESSES_FILE, SessionConfig, run_session
+from tiva_hil.session import PROCESSES_FILE, SessionConfig, run_session
 
 #: the frames the observer asks the hub for (the hub filters, so the others cost nothing)
 _OBSERVED = (0x010, 0x730, 0x701)

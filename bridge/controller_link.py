@@ -30,7 +30,6 @@ import can
 import canopen
 
 from bridge.node import Endpoint, Received
-from controllers.devices import DEVICE_NODE_IDS
 from protocols.descriptions import bis_monitor_object_dictionary, pump_object_dictionary
 from protocols.frames import (
     Frame,
@@ -45,6 +44,7 @@ from protocols.ids import (
     COB_BIS_PROC2,
     COB_BIS_PROC3,
     COB_SIM_CLOCK,
+    DEVICE_NODE_IDS,
     NODE_BIS_MONITOR,
     NODE_CONTROLLER,
     PUMP_NODE_IDS,

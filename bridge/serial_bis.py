@@ -4,7 +4,7 @@ The wire format is :mod:`protocols.bis_vista`; this module reads a port and turn
 into :class:`BisReading` values:
 
 - **Port**: any pyserial URL (``/dev/ttyUSB0``, ``loop://``, a pty path such as the one of
-  :class:`patient_emulator.serial_faces.BisVistaFace`), 57600 8N1.
+  :class:`bridge.processes.serial_faces.BisVistaFace`), 57600 8N1.
 - **Receive loop** (:meth:`BisVistaDriver.poll`): reads what the port has (waiting up to a
   timeout for the first bytes), feeds the resynchronising parser and decodes every DATA packet.
   Nothing stops it: a packet with a bad checksum or structure (parser counters), a message that

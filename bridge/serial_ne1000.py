@@ -3,7 +3,7 @@
 The wire format is :mod:`protocols.ne1000`; this module adds the port, time and failure handling:
 
 - **Port**: any pyserial URL (``/dev/ttyUSB0``, ``loop://``, a pty path such as the one of
-  :class:`patient_emulator.serial_faces.Ne1000Face`), 9600 8N1.
+  :class:`bridge.processes.serial_faces.Ne1000Face`), 9600 8N1.
 - **Start** (:meth:`Ne1000Driver.start`): ``SAF<n>`` in a safe-mode frame (the pump may be in
   basic mode, or have its power-on reset alarm pending: the first answer is then an unframed
   reply or the alarm, and the command is retried), then ``VER``, which must name an NE-1000.

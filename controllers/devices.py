@@ -10,16 +10,12 @@ the in-process loop from the emulator core's frames: the same path.
 from __future__ import annotations
 
 import dataclasses
-from typing import Final
 
 from controllers.supervisor import PumpObservation, TickInputs
 from protocols.frames import BisProc1, BisProc2, BisProc3, Emcy, Frame, PumpStatus, PumpVolume
-from protocols.ids import NODE_BIS_MONITOR, PUMP_NODE_IDS
+from protocols.ids import DEVICE_NODE_IDS, PUMP_NODE_IDS
 
-__all__ = ["DEVICE_NODE_IDS", "DeviceClients", "MonitorClient", "PumpClient"]
-
-#: every device the controller consumes the heartbeat of: both pumps, then the monitor
-DEVICE_NODE_IDS: Final = (*PUMP_NODE_IDS, NODE_BIS_MONITOR)
+__all__ = ["DeviceClients", "MonitorClient", "PumpClient"]
 
 
 @dataclasses.dataclass

@@ -17,8 +17,8 @@ Rules, tick by tick:
   the supervisor never lets a rate increase, whatever the controller returned; the first tick
   of such an episode raises EMCY 0xFF10 (once per episode), the first usable BIS after it sends
   the EMCY error reset (0x0000).
-* Rates: mg/s and ug/s become uL/h through :func:`patient_emulator.pump.ul_h_from_mg_s` and
-  :func:`~patient_emulator.pump.ul_h_from_ug_s` (nearest 1 uL/h), clamped to the pump's maximum
+* Rates: mg/s and ug/s become uL/h through :func:`protocols.units.ul_h_from_mg_s` and
+  :func:`~protocols.units.ul_h_from_ug_s` (nearest 1 uL/h), clamped to the pump's maximum
   (object 0x2003 read over SDO). 6.67 mg/s at 20 mg/mL is 1 200 600 uL/h > 1 200 000 uL/h: the
   command is 1 200 000 and the step records the clamp.
 * Pump alarm (State ALARM in the latest PUMP_STATUS): reported (an event), not fought: that pump
@@ -41,7 +41,6 @@ from pathlib import Path
 from typing import IO, Final
 
 from controllers.base import Controller, Diagnostics
-from patient_emulator.pump import ul_h_from_mg_s, ul_h_from_ug_s
 from protocols.descriptions import PUMP_DRUGS, DrugCode
 from protocols.frames import (
     BisFlags,
@@ -57,6 +56,7 @@ from protocols.frames import (
     PumpVolume,
 )
 from protocols.ids import NODE_CONTROLLER, NODE_PROPOFOL_PUMP, NODE_REMIFENTANIL_PUMP
+from protocols.units import ul_h_from_mg_s, ul_h_from_ug_s
 
 __all__ = [
     "BIS_STALE_AFTER_S",

@@ -109,9 +109,9 @@ from protocols.frames import (
     PumpCommand,
     PumpState,
 )
+from protocols.units import round_half_up, ug_s_from_ul_h
 
 #: 1 uL/h in mL/s is 1 / (1000 uL/mL * 3600 s/h).
-UL_H_PER_ML_S = 3_600_000
 #: Near-empty alarm at this fraction of the syringe volume remaining (PROTOCOL.md 4.3).
 NEAR_EMPTY_FRACTION = 0.10
 #: The largest rate the u24 "actual rate" field of PUMP_STATUS can carry, uL/h.
@@ -126,49 +126,6 @@ class PumpError(ValueError):
 
 class PumpStateError(RuntimeError):
     """An operator action that the pump's current state does not allow."""
-
-
-# --------------------------------------------------------------------------------------------
-# Conversions
-# --------------------------------------------------------------------------------------------
-
-
-def _round_half_up(x: float) -> int:
-    """Nearest integer, halves up; ``x`` is first rounded to 9 decimals so that a decimal half
-    that binary floating point misses by an ulp (e.g. 2.675 * 100) still rounds up."""
-    return math.floor(round(x, 9) + 0.5)
-
-
-def ug_s_from_ul_h(rate_ul_h: float, concentration_ug_ml: float) -> float:
-    """Drug rate in ug/s of a volume rate in uL/h: rate x concentration (exact, no rounding)."""
-    return rate_ul_h * concentration_ug_ml / UL_H_PER_ML_S
-
-
-def mg_s_from_ul_h(rate_ul_h: float, concentration_ug_ml: float) -> float:
-    """Drug rate in mg/s of a volume rate in uL/h (exact, no rounding)."""
-    return ug_s_from_ul_h(rate_ul_h, concentration_ug_ml) / 1000.0
-
-
-def ul_h_from_ug_s(drug_rate_ug_s: float, concentration_ug_ml: float) -> int:
-    """The PUMP_CMD rate in uL/h for a drug rate in ug/s.
-
-    Rounded to the nearest 1 uL/h, halves up (the pump's resolution). Not clipped: the caller
-    compares with the pump's ``max_rate_ul_h``.
-    """
-    if not (math.isfinite(drug_rate_ug_s) and drug_rate_ug_s >= 0.0):
-        raise PumpError(f"drug_rate_ug_s: must be finite and >= 0 ug/s, got {drug_rate_ug_s!r}")
-    if not (math.isfinite(concentration_ug_ml) and concentration_ug_ml > 0.0):
-        raise PumpError(
-            f"concentration_ug_ml: must be finite and > 0 ug/mL, got {concentration_ug_ml!r}"
-        )
-    return _round_half_up(drug_rate_ug_s * UL_H_PER_ML_S / concentration_ug_ml)
-
-
-def ul_h_from_mg_s(drug_rate_mg_s: float, concentration_ug_ml: float) -> int:
-    """The PUMP_CMD rate in uL/h for a drug rate in mg/s (nearest 1 uL/h, halves up)."""
-    if not (math.isfinite(drug_rate_mg_s) and drug_rate_mg_s >= 0.0):
-        raise PumpError(f"drug_rate_mg_s: must be finite and >= 0 mg/s, got {drug_rate_mg_s!r}")
-    return ul_h_from_ug_s(drug_rate_mg_s * 1000.0, concentration_ug_ml)
 
 
 # --------------------------------------------------------------------------------------------
@@ -509,8 +466,8 @@ class SyringePump:
     def volume(self) -> PumpVolume:
         """PUMP_VOLUME content at the pump's time."""
         return PumpVolume(
-            volume_infused_ul=_round_half_up(self._infused_ul),
-            syringe_remaining_x10_ml=_round_half_up(self._remaining_ul / 100.0),
+            volume_infused_ul=round_half_up(self._infused_ul),
+            syringe_remaining_x10_ml=round_half_up(self._remaining_ul / 100.0),
         )
 
     @property

@@ -16,6 +16,8 @@ NODE_REMIFENTANIL_PUMP: Final = 0x22
 NODE_BIS_MONITOR: Final = 0x30
 #: the two syringe pumps, drug 1 then drug 2
 PUMP_NODE_IDS: Final = (NODE_PROPOFOL_PUMP, NODE_REMIFENTANIL_PUMP)
+#: every device the controller consumes the heartbeat of: both pumps, then the monitor
+DEVICE_NODE_IDS: Final = (*PUMP_NODE_IDS, NODE_BIS_MONITOR)
 #: valid CANopen node ids (CiA 301)
 NODE_ID_MIN: Final = 1
 NODE_ID_MAX: Final = 127

@@ -73,9 +73,10 @@ from patient_emulator.models.spec import PatientSpec
 from patient_emulator.monitor import MonitorConfig
 from patient_emulator.noise import BisNoise, NoiseConfig
 from patient_emulator.patient import Patient
-from patient_emulator.pump import PROPOFOL_PUMP, REMIFENTANIL_PUMP, UL_H_PER_ML_S, PumpConfig
+from patient_emulator.pump import PROPOFOL_PUMP, REMIFENTANIL_PUMP, PumpConfig
 from protocols.frames import NmtCommand, PumpAlarm
 from protocols.ids import NODE_BIS_MONITOR, NODE_CONTROLLER, PUMP_NODE_IDS
+from protocols.units import UL_H_PER_ML_S
 from tiva_hil.metrics import InductionMetrics, induction_metrics
 
 LinkMode = Literal["devices", "ideal"]

@@ -65,7 +65,8 @@ from bridge.bus import BusChoice, open_bus, resolve_bus
 from bridge.hub import bus_environment
 from bridge.processes.hub import HubProcess
 from controllers.registry import controller_label
-from patient_emulator.models.pk import Covariates, Sex
+from patient_emulator.models.pk import Covariates
+from patient_emulator.models.spec import DEFAULT_COVARIATES
 from protocols.errors import DecodeError
 from protocols.frames import BisProc1, SimClock
 from protocols.ids import COB_BIS_PROC1, COB_SIM_CLOCK
@@ -90,15 +91,12 @@ from tiva_hil.session_plot import plot_session
 logger = logging.getLogger(__name__)
 
 __all__ = [
-    "DEFAULT_COVARIATES",
     "SessionConfig",
     "SessionResult",
     "new_session_dir",
     "run_session",
 ]
 
-#: the embedded default patient (35 y, 170 cm, 70 kg, male)
-DEFAULT_COVARIATES: Final = Covariates(age_yr=35.0, height_cm=170.0, weight_kg=70.0, sex=Sex.MALE)
 #: how long a child gets to exit by itself, then after SIGINT, then after SIGTERM, s
 GRACE_S: Final = 8.0
 #: how long the controller may take to print READY (an MPC builds its solver first), s

@@ -55,7 +55,7 @@ from bridge.controller_link import HEARTBEAT_TIMEOUT_S, ControllerLink, SdoReadE
 from bridge.processes import args as cli_args
 from bridge.recording import RecordingOptions, SessionRecorder, add_recording_arguments
 from controllers.base import Controller
-from controllers.devices import DEVICE_NODE_IDS, DeviceClients
+from controllers.devices import DeviceClients
 from controllers.presets import CONTROLLER_PRESETS
 from controllers.registry import CONTROLLER_NAMES, make_controller
 from controllers.supervisor import (
@@ -65,9 +65,16 @@ from controllers.supervisor import (
     SupervisorEvent,
     SupervisorEventKind,
 )
+from patient_emulator.models.population import draw_patient
+from patient_emulator.models.spec import DEFAULT_COVARIATES, nominal_spec
 from protocols.descriptions import PUMP_DRUGS, DrugCode
 from protocols.frames import ClockMode, ClockState, NmtCommand, SimClock
-from protocols.ids import NODE_CONTROLLER, NODE_PROPOFOL_PUMP, NODE_REMIFENTANIL_PUMP
+from protocols.ids import (
+    DEVICE_NODE_IDS,
+    NODE_CONTROLLER,
+    NODE_PROPOFOL_PUMP,
+    NODE_REMIFENTANIL_PUMP,
+)
 from protocols.session import CONTROLLER_EVENTS_FILE as EVENTS_FILE
 from protocols.session import CONTROLLER_STEPS_FILE as STEPS_FILE
 from protocols.session import CONTROLLER_SUMMARY_FILE as SUMMARY_FILE
@@ -371,10 +378,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _patient_spec(args: argparse.Namespace) -> Any:
-    from patient_emulator.models.population import draw_patient
-    from patient_emulator.models.spec import nominal_spec
-    from tiva_hil.session import DEFAULT_COVARIATES
-
     if args.seed is not None:
         return draw_patient(args.seed, args.index).spec
     return nominal_spec(args.patient or DEFAULT_COVARIATES)

@@ -107,7 +107,7 @@ from patient_emulator.emulator_core import (
     TickReadings,
 )
 from patient_emulator.models.population import DEFAULT_PRESET, PRESETS, sample_patient
-from patient_emulator.models.spec import PatientSpec, nominal_spec, parse_patient
+from patient_emulator.models.spec import DEFAULT_COVARIATES, PatientSpec, nominal_spec
 from patient_emulator.noise import NoiseConfig, noise_generator
 from patient_emulator.pump import PumpConfig
 from protocols.descriptions import bis_monitor_object_dictionary
@@ -626,7 +626,7 @@ def _spec(args: argparse.Namespace, parser: argparse.ArgumentParser) -> PatientS
     try:
         if args.seed is not None:
             return sample_patient(args.seed, args.index, args.preset)
-        covariates = args.patient if args.patient is not None else parse_patient("35,170,70,M")
+        covariates = args.patient if args.patient is not None else DEFAULT_COVARIATES
         return nominal_spec(covariates)
     except ValueError as exc:
         parser.error(f"--patient: {exc}")

@@ -2,8 +2,8 @@
 
 Instead of CAN nodes, the emulator presents each pump model of its
 :class:`~patient_emulator.emulator_core.EmulatorCore` as an emulated NE-1000
-(:class:`~patient_emulator.serial_faces.Ne1000Face`) and its monitor as a BIS Vista stream
-(:class:`~patient_emulator.serial_faces.BisVistaFace`), each on a pty; ``tiva-bridge`` processes
+(:class:`~bridge.processes.serial_faces.Ne1000Face`) and its monitor as a BIS Vista stream
+(:class:`~bridge.processes.serial_faces.BisVistaFace`), each on a pty; ``tiva-bridge`` processes
 connect them to the bus. On the bus the emulator is only the simulation clock.
 
 Real time only (serial devices have no simulation clock): tick t starts at wall time t / speed
@@ -39,9 +39,9 @@ from pathlib import Path
 import can
 
 from bridge.node import Endpoint
+from bridge.processes.serial_faces import BisVistaFace, Ne1000Face
 from patient_emulator.emulator_core import PUMPS, TICK_S, EmulatorCore, EmulatorRecord
 from patient_emulator.monitor import BisMonitor
-from patient_emulator.serial_faces import BisVistaFace, Ne1000Face
 from protocols.frames import ClockMode, ClockState, SimClock
 from protocols.ids import NODE_BIS_MONITOR, NODE_CONTROLLER
 from protocols.session import READY, EmulatorExit

@@ -19,6 +19,8 @@ from patient_emulator.models.pk import (
 )
 
 _PATIENT_FIELDS = ("age_yr", "height_cm", "weight_kg", "sex")
+#: the embedded default patient (35 y, 170 cm, 70 kg, male)
+DEFAULT_COVARIATES = Covariates(age_yr=35.0, height_cm=170.0, weight_kg=70.0, sex=Sex.MALE)
 
 
 @dataclass(frozen=True)

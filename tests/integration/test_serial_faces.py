@@ -24,6 +24,12 @@ import nesp_lib
 import pytest
 import serial
 
+from bridge.processes.serial_faces import (
+    BisVistaFace,
+    Ne1000Face,
+    RealTimeRunner,
+    processed_variables_of,
+)
 from bridge.serial_bis import BisCommError, BisReading, BisVistaDriver
 from bridge.serial_ne1000 import (
     Ne1000AlarmError,
@@ -34,12 +40,6 @@ from bridge.serial_ne1000 import (
 )
 from patient_emulator.monitor import BisMonitor, LeadOff
 from patient_emulator.pump import PROPOFOL_PUMP, SyringePump
-from patient_emulator.serial_faces import (
-    BisVistaFace,
-    Ne1000Face,
-    RealTimeRunner,
-    processed_variables_of,
-)
 from protocols import bis_vista, ne1000
 from protocols.frames import PumpState
 from protocols.ne1000 import AlarmCode, ErrorCode, PumpStatus

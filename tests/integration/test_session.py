@@ -29,11 +29,10 @@ from bridge.bus import open_bus
 from bridge.processes.controller import EXIT_PEER_LOST, EXIT_REFUSED
 from bridge.processes.hub import HubProcess
 from controllers.registry import make_controller
-from patient_emulator.models.spec import nominal_spec
+from patient_emulator.models.spec import DEFAULT_COVARIATES, nominal_spec
 from protocols.descriptions import load_dbc
 from protocols.frames import Emcy, Nmt, NmtCommand, SimClock
 from tiva_hil.closed_loop import LoopSettings, run_closed_loop
-from tiva_hil.session import DEFAULT_COVARIATES
 
 #: liveness bound for one session (not a speed requirement)
 SESSION_TIMEOUT_S = 120.0

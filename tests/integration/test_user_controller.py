@@ -12,8 +12,7 @@ from pathlib import Path
 import pytest
 
 from controllers.registry import check_controller_name, load_user_controller
-from patient_emulator.models.spec import nominal_spec
-from tiva_hil.session import DEFAULT_COVARIATES
+from patient_emulator.models.spec import DEFAULT_COVARIATES, nominal_spec
 
 USER_MODULE = '''
 from controllers.base import Controller, Diagnostics, Rates, StepOutput

@@ -15,7 +15,8 @@ compiled on the host first: the guest would compile them in every process):
 ``reference``
     the in-process loop of each session on the same (guest) CPU, in the background from the
     start (beside the checks, on the guest's second vCPU), left in the same folder; the
-    patient's covariates come from the host (``tiva_hil.session.DEFAULT_COVARIATES``, as the
+    patient's covariates come from the host (``patient_emulator.models.spec.DEFAULT_COVARIATES``, as
+    the
     two processes use): importing that module pulls in rerun, some 17 s of the emulated CPU.
 
 The tests judge those results on the host, against the frames this module built and against
@@ -566,7 +567,7 @@ def vm_commands() -> tuple[VmCommand, ...]:
     reference from the start, beside them (host side: it imports ``tiva_hil.session``)."""
     import dataclasses
 
-    from tiva_hil.session import DEFAULT_COVARIATES
+    from patient_emulator.models.spec import DEFAULT_COVARIATES
 
     covariates = {**dataclasses.asdict(DEFAULT_COVARIATES), "sex": DEFAULT_COVARIATES.sex.name}
     return (
@@ -579,8 +580,7 @@ def vm_commands() -> tuple[VmCommand, ...]:
 @pytest.fixture(scope="module")
 def session(vm_run: Callable[[Sequence[VmCommand]], VmSession]) -> VmSession:
     from controllers.registry import make_controller
-    from patient_emulator.models.spec import nominal_spec
-    from tiva_hil.session import DEFAULT_COVARIATES
+    from patient_emulator.models.spec import DEFAULT_COVARIATES, nominal_spec
 
     # the MMPC's solver library is compiled (or found) in the host's cache, which the guest
     # reads: compiling it on the emulated CPU would take minutes; so are the project's modules

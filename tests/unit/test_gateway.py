@@ -1,7 +1,7 @@
 """The serial-to-CAN gateways (bridge.processes.gateway) against the emulated serial devices.
 
-A gateway talks to a real pty: an :class:`~patient_emulator.serial_faces.Ne1000Face` (or a
-:class:`~patient_emulator.serial_faces.BisVistaFace`) backed by the emulator's device model and
+A gateway talks to a real pty: an :class:`~bridge.processes.serial_faces.Ne1000Face` (or a
+:class:`~bridge.processes.serial_faces.BisVistaFace`) backed by the emulator's device model and
 stepped by a thread; its CAN side is a python-can ``virtual`` bus, with a test "controller"
 (an :class:`~bridge.node.Endpoint`) on a second connection to the same channel.
 
@@ -35,11 +35,11 @@ from bridge.processes.gateway import (
     PumpGateway,
     bis_frames,
 )
+from bridge.processes.serial_faces import BisVistaFace, Ne1000Face
 from bridge.serial_bis import BisVistaDriver
 from bridge.serial_ne1000 import Ne1000Driver, quantise_rate_ul_h
 from patient_emulator.monitor import BisMonitor, MonitorConfig
 from patient_emulator.pump import PROPOFOL_PUMP, PumpConfig, SyringePump
-from patient_emulator.serial_faces import BisVistaFace, Ne1000Face
 from protocols.descriptions import DrugCode
 from protocols.frames import (
     NO_VALUE,

@@ -27,16 +27,19 @@ from patient_emulator.pump import (
     PumpError,
     PumpStateError,
     SyringePump,
-    mg_s_from_ul_h,
-    ug_s_from_ul_h,
-    ul_h_from_mg_s,
-    ul_h_from_ug_s,
 )
 from protocols.descriptions import DrugCode, pump_object_dictionary
 from protocols.frames import EmcyCode, NmtCommand, NmtState, PumpAlarm, PumpCommand, PumpState
 from protocols.frames import PumpStatus as PumpStatusFrame
 from protocols.frames import PumpVolume as PumpVolumeFrame
 from protocols.ids import NODE_PROPOFOL_PUMP, NODE_REMIFENTANIL_PUMP
+from protocols.units import (
+    UnitError,
+    mg_s_from_ul_h,
+    ug_s_from_ul_h,
+    ul_h_from_mg_s,
+    ul_h_from_ug_s,
+)
 
 C = PumpCommand
 MAX = 1_200_000  # uL/h, the default maximum
@@ -203,7 +206,7 @@ def test_conversion_rounds_to_nearest_ul_h_halves_up() -> None:
     ],
 )
 def test_conversion_refuses_bad_input(call: object, message: str) -> None:
-    with pytest.raises(PumpError, match=message):
+    with pytest.raises(UnitError, match=message):
         call()  # type: ignore[operator]
 
 

@@ -2,7 +2,7 @@
 
 The peer side of each pty is scripted here byte by byte (replies built with the pure dialects),
 so every transcript, retry and count is exact; the emulated devices of
-patient_emulator.serial_faces are tested with the drivers in tests/integration.
+bridge.processes.serial_faces are tested with the drivers in tests/integration.
 """
 
 from __future__ import annotations
