@@ -108,7 +108,7 @@ DEFAULT_FLUSH_EVERY_STEPS: Final = 100
 DEFAULT_FLUSH_INTERVAL_S: Final = 1.0
 #: rerun's default gRPC URL of a viewer on this machine
 DEFAULT_CONNECT_URL: Final = "rerun+http://127.0.0.1:9876/proxy"
-#: the BIS target band of general anaesthesia drawn with the BIS (paper.md: target 50)
+#: the BIS target band of general anaesthesia drawn with the BIS (the paper: target 50)
 BIS_TARGET_BAND: Final = (40.0, 60.0)
 
 Side = Literal["emulator", "controller", "replay"]

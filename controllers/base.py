@@ -1,6 +1,6 @@
 """The one step interface shared by every controller (PID, EKF+NMPC, MMPC).
 
-Loop order (``../shared/reference/paper.md``, "Loop order"), the same for all three: the plant
+Loop order (the paper's "Loop order"), the same for all three: the plant
 steps with the current rates and returns BIS; the controller then computes the next rates from
 that BIS. The very first rates, applied before any measurement, are the controller's
 :attr:`Controller.first_rates` (PID 0, the MPCs 1e-3 for both drugs).

@@ -1,4 +1,4 @@
-"""The extended Kalman filter of the reference study's NMPC and MMPC (``paper.md``, "EKF").
+"""The extended Kalman filter of the reference study's NMPC and MMPC (the paper, "EKF").
 
 State (8): the first four states of each drug, propofol [C1, C2, C3, Ce] in ug/mL then
 remifentanil [C1, C2, C3, Ce] in ng/mL. Input: [propofol mg/s, remifentanil ug/s]. Output: BIS of
@@ -98,7 +98,8 @@ def internal_model(
 
     Given a :class:`PatientSpec`, only its covariates and PK model names are used (its sampled
     PK parameters are what the controller cannot know). ``coupling`` is the internal model's
-    ("legacy-transposed" reproduces defect 4 of ``paper.md``: the code's internal model carried
+    ("legacy-transposed" reproduces defect 4 of
+    :data:`patient_emulator.models.population.LEGACY_DEFECTS`: the code's internal model carried
     the simulator's transposed coupling).
     """
     if isinstance(spec_or_covariates, PatientSpec):

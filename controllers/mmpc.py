@@ -1,4 +1,4 @@
-"""The multi-model predictive controller of the reference study (``paper.md``, "MMPC").
+"""The multi-model predictive controller of the reference study (the paper, "MMPC").
 
 45 EKFs, one per point of the PD grid nominal x exp(k w) with w = sqrt(ln(1 + cv^2)): cv 0.182,
 k in (-2, 0, 1) for C50p; cv 0.888, k in (-3, -2, -1, 0, 1) for C50r; cv 0.304, k in (-2, 0, 1)

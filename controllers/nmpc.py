@@ -1,4 +1,4 @@
-"""The EKF + NMPC controller of the reference study (``paper.md``, "NMPC"), and the predictive core
+"""The EKF + NMPC controller of the reference study (the paper, "NMPC"), and the predictive core
 it shares with the MMPC (:class:`PredictiveCore`).
 
 Every Ts = 2 s, on the k-th returned BIS:

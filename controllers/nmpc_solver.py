@@ -9,7 +9,7 @@ remifentanil ug/s) that minimise
 with x = [C1, C2, C3, Ce] of propofol then of remifentanil, A and B the patient's discrete
 (zero-order-hold) PK and BIS the Bouillon surface with beta = 0 and E0 = Emax
 (``patient_emulator.models.pd``), parametrised by theta = (C50p, C50r, gamma). The horizon is
-N = Nu (``../shared/reference/paper.md``, section Controllers: quartic cost in the absolute
+N = Nu (the paper, section Controllers: quartic cost in the absolute
 input, R = 10^0.6 diag(10, 1)).
 
 Single shooting: the PK is linear, so x_k is affine in U and is built symbolically from the

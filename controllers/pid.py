@@ -1,4 +1,4 @@
-"""The PID of Merigo et al. (2019) as the reference study runs it (``paper.md``, "Controllers").
+"""The PID of Merigo et al. (2019) as the reference study runs it (the paper, "Controllers").
 
 Citation: Merigo L, Padula F, Latronico N, Paltenghi M, Visioli A. Optimized PID control of
 propofol and remifentanil coadministration for general anesthesia. Communications in Nonlinear

@@ -17,7 +17,7 @@ __all__ = [
 
 @dataclass(frozen=True)
 class ControllerPreset:
-    """The places where the reference study's code departs from its paper (``paper.md``).
+    """The places where the reference study's code departs from its paper (the paper).
 
     Attributes
     ----------

@@ -1,5 +1,5 @@
 """The controller side of one lockstep tick, transport-free: a controller plus its safety
-supervisor (``../shared/PROTOCOL.md`` sections 4 and 5, ``notes/SESSION_CONTRACT.md``).
+supervisor (PROTOCOL.md sections 4 and 5, :mod:`protocols.session`).
 
 :class:`ControllerCore` is what both the bus process (:mod:`bridge.processes.controller`) and the
 in-process closed loop call: it takes what the controller knows at tick t (:class:`TickInputs`:

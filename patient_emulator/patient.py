@@ -1,7 +1,7 @@
 """The virtual patient: both drugs' PK (3 compartments + effect site) and the Bouillon BIS surface,
 advanced in discrete time with a zero-order hold on the infusion rates.
 
-Row convention (the reference simulator's, ``../shared/reference/pas/README.md``): after k calls
+Row convention (the reference simulator's): after k calls
 of :meth:`Patient.step` the state is the one at t = k ts; before any call the state is zero and
 BIS = E0. :meth:`Patient.step` returns the BIS *after* the step.
 

@@ -1,7 +1,7 @@
 """The in-process closed loop: one patient, its two syringe pumps and BIS monitor, one controller.
 
 The devices link joins the two transport-free cores of the two-process session
-(``/work/notes/SESSION_CONTRACT.md``): :class:`patient_emulator.emulator_core.EmulatorCore`
+(:mod:`protocols.session`): :class:`patient_emulator.emulator_core.EmulatorCore`
 (the patient, the two :class:`~patient_emulator.pump.SyringePump` and the
 :class:`~patient_emulator.monitor.BisMonitor`) and :class:`controllers.supervisor.ControllerCore`
 (the controller and its safety supervisor). What crosses between them are the wire values
@@ -40,7 +40,7 @@ Link modes
     s of the NMPC loop: the MPC amplifies state differences of about 1e-15), so exact
     replication uses ``tick_s = ts_s``.
 
-Paper loop order ("Loop order" of ``paper.md``): the controller's k-th step (k from 0) sees the
+Paper loop order (the paper's "Loop order"): the controller's k-th step (k from 0) sees the
 BIS at t = (k + 1) ts_s, the state after k + 1 plant steps, and the induction metrics stamp it
 k ts_s (:meth:`LoopRecord.controller_bis` is that series; 10 min: 600 PID steps, 300 MPC
 steps). Metrics are computed on the patient's BIS (disturbance included, without measurement
@@ -213,7 +213,7 @@ class LoopRecord:
         return np.array([r.bis_true for r in self.controller_ticks])
 
     def metrics(self) -> InductionMetrics:
-        """Induction metrics of :meth:`controller_bis` (paper.md, "Metrics")."""
+        """Induction metrics of :meth:`controller_bis` (the paper, "Metrics")."""
         return induction_metrics(self.controller_bis(), self.controller_ts_s)
 
 

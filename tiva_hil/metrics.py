@@ -4,7 +4,7 @@ All metrics take a BIS series sampled at ``t_k = k ts_s`` (k from 0) and report 
 unless the name says otherwise. They follow the reference simulator (PAS 1.0.0,
 ``compute_control_metrics``, ``new_metrics_induction``, ``new_metrics_maintenance``), whose
 induction metrics are the ones of Ionescu et al. (IEEE TBME 2008;55(9):2161-70) as
-``../shared/reference/paper.md`` defines them; its index conventions are kept exactly, and
+The paper defines them; its index conventions are kept exactly, and
 documented where they are surprising. All comparisons are strict.
 
 Induction (:func:`induction_metrics`):
@@ -161,7 +161,7 @@ def _induction(y: FloatArray, t_s: FloatArray) -> InductionMetrics:
 
 
 def induction_metrics(bis: npt.ArrayLike, ts_s: float = 1.0) -> InductionMetrics:
-    """TT, BIS_NADIR, ST10, ST20 and US of a BIS series sampled at ``k ts_s`` (paper.md)."""
+    """TT, BIS_NADIR, ST10, ST20 and US of a BIS series sampled at ``k ts_s`` (the paper)."""
     y = _check_series(bis, ts_s)
     return _induction(y, _time_s(y.size, ts_s))
 
@@ -281,7 +281,7 @@ def maintenance_extra_metrics(bis: npt.ArrayLike, ts_s: float = 1.0) -> Maintena
 
 
 # --------------------------------------------------------------------------------------------
-# The paper's table (Table III of paper.md)
+# The paper's table (Table III of the paper)
 # --------------------------------------------------------------------------------------------
 
 #: (field, column header, extreme) in the order of the paper's table.
@@ -340,7 +340,7 @@ def format_cell(s: ColumnSummary, label_extreme: bool) -> str:
 def markdown_table(per_controller: Mapping[str, Sequence[InductionMetrics]]) -> str:
     """The paper's Table III as Markdown, one row per controller in the mapping's order.
 
-    Cell format exactly as paper.md prints it: ``1.21±0.25 (max 2.13)`` in the first row (the
+    Cell format exactly as the paper prints it: ``1.21±0.25 (max 2.13)`` in the first row (the
     extreme labelled ``max``, or ``min`` for BIS_NADIR), ``2.43±1.27 (7.67)`` in the others;
     numbers by :func:`format_number`. Columns are not padded (the rendered table is the same).
     """

@@ -37,7 +37,7 @@ Outputs (in DIR)
     line, versions, timings, machine load; ``runs`` lists every run into the folder).
 
 The metrics are those of :meth:`tiva_hil.closed_loop.LoopRecord.metrics`: the patient's BIS at
-the controller's sampling instants, the k-th stamped k Ts (paper.md, "Loop order").
+the controller's sampling instants, the k-th stamped k Ts (the paper, "Loop order").
 """
 
 from __future__ import annotations

@@ -2,8 +2,7 @@
 
 It opens the bus (python-can configuration, :mod:`bridge.bus`), builds the controller, prints
 ``READY`` on stdout, then follows the emulator's simulation clock
-(``notes/SESSION_CONTRACT.md``; W2's ``patient_emulator/emulator.py`` docstring states it in
-full):
+(the session contract, :mod:`protocols.session`):
 
 * until the first SIM_CLOCK it sends its heartbeat every wall second (the emulator starts tick 0
   once it has seen it); SIM_CLOCK(t) and the monitor's heartbeat (the tick's last frame in

@@ -2,7 +2,7 @@
 
 Each model is a table of covariate formulas with its citation (:class:`PKModel`). The formulas
 are the published ones as the reference simulator (PAS 1.0.0) computes them
-(``../shared/reference/pk_models.md``); where PAS departs from the publication we follow the
+(the reference simulator, PAS); where PAS departs from the publication we follow the
 publication and say so in the model's ``note``.
 
 States are concentrations: ``[C1 plasma, C2, C3, Ce]`` in ug/mL (= mg/L) for propofol and

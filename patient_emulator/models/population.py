@@ -6,7 +6,7 @@ on which other patients were drawn, in which order or in which process.
 Presets
 -------
 ``default``
-    The study's covariates (Aubouin-Pairault et al. 2023, ``../shared/reference/paper.md``): age
+    The study's covariates (Aubouin-Pairault et al. 2023): age
     18..69 yr, height 150..189 cm, weight 50..99 kg, integers, uniform, sex uniform (M/F). Every
     PK parameter of both drugs (V1, V2, V3, Cl1, Cl2, Cl3, ke0; Schnider propofol, Minto
     remifentanil) is multiplied by ``exp(N(0, w))`` with the paper's Table I ``w``
@@ -33,7 +33,7 @@ Presets
 
 ``aubouin2023-legacy-pid`` and ``aubouin2023-legacy-mpc``
     Replication presets. They reproduce, on purpose, the defects of the reference simulator used
-    for the paper (paper.md, section "Defects"; each is spelled out in :data:`LEGACY_DEFECTS`),
+    for the paper (each is spelled out in :data:`LEGACY_DEFECTS`),
     so that the paper's Table III can be reproduced; never use them for new science. ``-pid`` is
     the PID study (sex drawn), ``-mpc`` the NMPC/MMPC studies (all female, no sex draw). Patient
     ``i`` uses the legacy ``numpy.random.RandomState(i)`` (equivalent to the legacy global seed
@@ -46,7 +46,7 @@ Presets
     "legacy-transposed"``, and :attr:`PatientDraw.nominal` is the controllers' nominal model of
     that study (the patient's covariate model, no draw, transposed coupling).
 
-    Check: the PID loop of paper.md on the 500 ``-pid`` patients gives the paper's Table III PID
+    Check: the PID loop of the paper on the 500 ``-pid`` patients gives the paper's Table III PID
     row, every printed digit (``tests/unit/test_population.py``).
 """
 
