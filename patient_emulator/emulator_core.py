@@ -55,6 +55,8 @@ from protocols.frames import (
     BisProc2,
     BisProc3,
     Emcy,
+    Frame,
+    Heartbeat,
     NmtCommand,
     NmtState,
     PumpCmd,
@@ -306,6 +308,24 @@ class EmulatorCore:
             bis_proc2=p2,
             bis_proc3=p3,
         )
+
+    def tick_frames(self, readings: TickReadings) -> tuple[Frame, ...]:
+        """The frames the nodes send at the tick of ``readings``, after SIM_CLOCK, in the
+        order of the session contract (:mod:`protocols.session`, step 3): for each pump its
+        EMCY frames, PUMP_STATUS and PUMP_VOLUME, then the monitor's BIS_PROC1..3, then the
+        heartbeats of both pumps and the monitor. A node in NMT Stopped sends its heartbeat
+        (and a pump its EMCY frames) only. The emulator process sends these frames on the bus;
+        the in-process loop hands them to the controller's device view."""
+        frames: list[Frame] = []
+        for node in PUMPS:
+            pump = readings.pump(node)
+            frames.extend(pump.emcy)
+            if self.nmt_state(node) is not NmtState.STOPPED:
+                frames.extend((pump.status, pump.volume))
+        if self._monitor_nmt is not NmtState.STOPPED:
+            frames.extend((readings.bis_proc1, readings.bis_proc2, readings.bis_proc3))
+        frames.extend(Heartbeat(node, self.nmt_state(node)) for node in (*PUMPS, NODE_BIS_MONITOR))
+        return tuple(frames)
 
     def _readings(self, node_id: int, t: float) -> PumpReadings:
         pump = self.pumps[node_id]

@@ -60,13 +60,8 @@ import numpy as np
 import numpy.typing as npt
 
 from controllers.base import Controller, Diagnostics, Rates
-from controllers.supervisor import (
-    ControllerCore,
-    ControllerStep,
-    PumpObservation,
-    PumpSetup,
-    TickInputs,
-)
+from controllers.devices import DeviceClients
+from controllers.supervisor import ControllerCore, ControllerStep, PumpSetup
 from patient_emulator.disturbances import PROFILES, compute_disturbance
 from patient_emulator.emulator_core import EmulatorCore, EmulatorRecord, EmulatorSettings
 from patient_emulator.models.spec import PatientSpec
@@ -75,7 +70,7 @@ from patient_emulator.noise import BisNoise, NoiseConfig
 from patient_emulator.patient import Patient
 from patient_emulator.pump import PROPOFOL_PUMP, REMIFENTANIL_PUMP, PumpConfig
 from protocols.frames import NmtCommand, PumpAlarm
-from protocols.ids import NODE_BIS_MONITOR, NODE_CONTROLLER, PUMP_NODE_IDS
+from protocols.ids import DEVICE_NODE_IDS, NODE_CONTROLLER, PUMP_NODE_IDS
 from protocols.units import UL_H_PER_ML_S
 from tiva_hil.metrics import InductionMetrics, induction_metrics
 
@@ -301,6 +296,7 @@ class ClosedLoop:
                 )
             )
             self.supervisor = ControllerCore(controller, propofol, remifentanil)
+            self._clients = DeviceClients()
             self.patient = self.emulator.patient
             self._records: list[TickRecord] = [self._devices_tick(0.0)]
         else:
@@ -317,30 +313,21 @@ class ClosedLoop:
     # ------------------------------------------------------------------------- devices link
 
     def _devices_tick(self, t: float) -> TickRecord:
-        """Tick t of the devices link: the emulator, then the supervisor, then its frames."""
+        """Tick t of the devices link, in the bus session's order (:mod:`protocols.session`):
+        the emulator core's frames reach the controller's device view, the controller core
+        answers, its heartbeat and then its commands act on the devices at t."""
         assert self.emulator is not None and self.supervisor is not None
-        emulator, supervisor = self.emulator, self.supervisor
+        emulator, clients = self.emulator, self._clients
         if t == 0.0:
             emulator.boot()
         readings = emulator.advance(t)
+        for frame in emulator.tick_frames(readings):
+            clients.update(frame, t)
         if t == 0.0:  # the controller's boot (SDO checks aside): pre-operational, then start
             for nmt in (NmtCommand.ENTER_PRE_OPERATIONAL, NmtCommand.START):
-                for node in (*PUMP_NODE_IDS, NODE_BIS_MONITOR):
+                for node in DEVICE_NODE_IDS:
                     emulator.nmt_command(node, nmt)
-        pumps = (readings.propofol, readings.remifentanil)
-        out = supervisor.on_tick(
-            TickInputs(
-                t_s=t,
-                bis1=readings.bis_proc1,
-                bis1_received_t_s=t,
-                bis3=readings.bis_proc3,
-                pumps={
-                    node: PumpObservation(p.status, p.volume)
-                    for node, p in zip(PUMP_NODE_IDS, pumps, strict=True)
-                },
-                emcy=(*pumps[0].emcy, *pumps[1].emcy),
-            )
-        )
+        out = self.supervisor.on_tick(clients.tick_inputs(t))
         emulator.heartbeat_received(NODE_CONTROLLER)
         for command in out.commands:
             emulator.apply_command(command.node_id, command)

@@ -114,6 +114,7 @@ from protocols.descriptions import bis_monitor_object_dictionary
 from protocols.frames import (
     ClockMode,
     ClockState,
+    Emcy,
     Frame,
     Heartbeat,
     NmtCommand,
@@ -355,23 +356,12 @@ class Emulator:
     def _send(self, frame: Frame) -> None:
         self.endpoint.send(frame)
 
-    def _send_tick(self, readings: TickReadings, state: ClockState = ClockState.RUNNING) -> None:
-        core = self.core
-        self._send(SimClock(round(readings.t_s * 1000), self.mode, state))
-        for node in PUMPS:
-            pump = readings.pump(node)
-            for emcy in pump.emcy:
-                self._error_register[node] = emcy.error_register
-                self._send(emcy)
-            if core.nmt_state(node) is not NmtState.STOPPED:
-                self._send(pump.status)
-                self._send(pump.volume)
-        if core.nmt_state(NODE_BIS_MONITOR) is not NmtState.STOPPED:
-            self._send(readings.bis_proc1)
-            self._send(readings.bis_proc2)
-            self._send(readings.bis_proc3)
-        for node in (*PUMPS, NODE_BIS_MONITOR):
-            self._send(Heartbeat(node, core.nmt_state(node)))
+    def _send_tick(self, readings: TickReadings) -> None:
+        self._send(SimClock(round(readings.t_s * 1000), self.mode, ClockState.RUNNING))
+        for frame in self.core.tick_frames(readings):
+            if isinstance(frame, Emcy):
+                self._error_register[frame.node_id] = frame.error_register
+            self._send(frame)
 
     # ------------------------------------------------------------------------------ the run
 
