@@ -32,8 +32,26 @@ Lockstep tick t (whole seconds of simulation time, one tick per second)
        over [t, t + 1); the row of tick t is written; then tick t + 1;
     6. after the last tick the emulator sends SIM_CLOCK(t_end, lockstep, finished).
 
-    In real time ticks follow the monotonic wall clock (optionally scaled), SIM_ACK is not
-    awaited and frames act at the simulation time of their arrival.
+    In real time tick t starts at wall time t / speed after tick 0 (monotonic clock), SIM_ACK
+    is not awaited, and frames act at the simulation time of their arrival (the wall clock
+    scaled by the speed, never past the next tick); heartbeat losses are measured on that
+    clock.
+
+Where PROTOCOL.md is silent
+    - Start: the nodes boot (boot-up heartbeats, NMT Pre-operational); tick 0 begins once a
+      controller heartbeat (0x701, any state) has been seen, within ``--startup-timeout-s`` of
+      wall time (else exit 4). The controller sends its heartbeat every wall second until it sees
+      SIM_CLOCK(0), so either process may start first.
+    - NMT commands, SDO requests and the controller heartbeat take effect on arrival, at the tick's
+      time t; only PUMP_CMD frames wait for the ACK. After NMT Reset node / Reset communication a
+      node sends its boot-up message and its E2E counters restart.
+    - PDOs go out in Pre-operational and Operational (PUMP_STATUS Alarms bit6 says "not
+      operational"), none in Stopped, where only the heartbeat is sent and SDO is not served.
+    - A pump's EMCY is sent in the tick after its event (a command rejected at SIM_ACK(t) is
+      reported by EMCY 0xFF01 and Alarms bit4 in tick t + 1).
+    - Controller heartbeat lost (the consumer heartbeat time of 0x1016:1, 3 s, on the simulation
+      clock: three ticks without one): the pumps' deadman has stopped the infusion at that tick;
+      its frames are sent, its row written, and the process exits with code 3.
 
 Files (in the session folder): :data:`BUS_LOG`, :data:`METRICS_FILE`, :data:`SESSION_FILE`,
 :data:`PROCESSES_FILE`, the figure :data:`FIGURE_FILE`, the rerun recordings

@@ -12,8 +12,7 @@ It opens the bus (python-can configuration, :mod:`bridge.bus`), builds the contr
 * at the first tick it boots the devices: NMT pre-operational to 0x21, 0x22, 0x30; SDO reads of
   the drug code (0x2000), concentration (0x2001) and maximum rate (0x2003) of both pumps; on a
   drug or concentration that differs from what it was told it logs every mismatch (node, object,
-  expected, read), sends NMT stop to all nodes and exits with :data:`EXIT_REFUSED`; otherwise
-  NMT start;
+  expected, read), sends NMT stop to all nodes and exits with REFUSED; otherwise NMT start;
 * every tick: :meth:`controllers.supervisor.ControllerCore.on_tick` (the controller runs at its
   sampling instants; stale/invalid BIS hold with EMCY 0xFF10; pump alarms reported), then the
   PUMP_CMD frames, its EMCY frames, its heartbeat and, in lockstep, SIM_ACK(t);
@@ -21,11 +20,10 @@ It opens the bus (python-can configuration, :mod:`bridge.bus`), builds the contr
   paper's IPOPT);
 * it watches the heartbeat of every device on the monotonic wall clock: a device silent for
   ``--heartbeat-timeout-s`` (in lockstep counted from the later of its heartbeat and the last
-  SIM_ACK) ends the process with :data:`EXIT_PEER_LOST`.
+  SIM_ACK) ends the process with :attr:`~protocols.session.ControllerExit.PEER_LOST`.
 
-Exit codes: 0 on SIM_CLOCK finished; :data:`EXIT_INTERRUPTED` (130) on SIGINT,
-:data:`EXIT_TERMINATED` (143) on SIGTERM; :data:`EXIT_ERROR` (1) on a bus or start failure
-(e.g. no SIM_CLOCK within ``--start-timeout-s``); 2 for bad arguments. On every exit path the
+Exit codes: :class:`protocols.session.ControllerExit` (ERROR also when no SIM_CLOCK comes within
+``--start-timeout-s``). On every exit path the
 per-step record (``controller_steps.csv``), the events (``controller_events.csv``) and a summary
 (``controller.json``: exit code and reason, SDO values, frame counts) are flushed to ``--out``.
 The same steps and events go to the session's rerun recording (:mod:`bridge.recording`:
@@ -85,12 +83,6 @@ from protocols.session import (
 
 logger = logging.getLogger("tiva-controller")
 
-EXIT_OK: Final = ControllerExit.OK
-EXIT_ERROR: Final = ControllerExit.ERROR
-EXIT_REFUSED: Final = ControllerExit.REFUSED
-EXIT_PEER_LOST: Final = ControllerExit.PEER_LOST
-EXIT_INTERRUPTED: Final = ControllerExit.INTERRUPTED
-EXIT_TERMINATED: Final = ControllerExit.TERMINATED
 
 OD_DRUG_CODE: Final = 0x2000
 OD_CONCENTRATION: Final = 0x2001
@@ -251,17 +243,23 @@ class ControllerProcess:
         while True:
             if signals.received is not None:
                 name = signal.Signals(signals.received).name
-                code = EXIT_INTERRUPTED if signals.received == signal.SIGINT else EXIT_TERMINATED
+                code = (
+                    ControllerExit.INTERRUPTED
+                    if signals.received == signal.SIGINT
+                    else ControllerExit.TERMINATED
+                )
                 return Outcome(code, f"{name} received")
             try:
                 received = self.link.get(_POLL_S)
             except can.CanError as exc:
-                return Outcome(EXIT_ERROR, f"bus failure: {exc}")
+                return Outcome(ControllerExit.ERROR, f"bus failure: {exc}")
             if received is not None:
                 frame = received.frame
                 if isinstance(frame, SimClock):
                     if frame.state is ClockState.FINISHED:
-                        return Outcome(EXIT_OK, f"SIM_CLOCK finished at t = {frame.t_s:g} s")
+                        return Outcome(
+                            ControllerExit.OK, f"SIM_CLOCK finished at t = {frame.t_s:g} s"
+                        )
                     self.mode = frame.mode
                 else:
                     self.clients.update(frame, 0.0 if ticks.clock is None else ticks.clock.t_s)
@@ -280,13 +278,13 @@ class ControllerProcess:
             if lost:
                 names = ", ".join(f"0x{n:02X}" for n in lost)
                 return Outcome(
-                    EXIT_PEER_LOST,
+                    ControllerExit.PEER_LOST,
                     f"heartbeat lost: {names} silent for {self.link.heartbeat_timeout_s:g} s",
                     {"lost_nodes": [f"0x{n:02X}" for n in lost]},
                 )
             if clock is None and now - started > self.start_timeout_s:
                 return Outcome(
-                    EXIT_ERROR, f"no SIM_CLOCK received within {self.start_timeout_s:g} s"
+                    ControllerExit.ERROR, f"no SIM_CLOCK received within {self.start_timeout_s:g} s"
                 )
 
 
@@ -297,9 +295,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tiva-controller",
         description="The controller process (node 0x01) of a TIVA-CAN session.",
-        epilog=f"Exit codes: 0 finished, {EXIT_ERROR} bus/start failure, 2 bad arguments, "
-        f"{EXIT_REFUSED} device mismatch (SDO), {EXIT_PEER_LOST} device heartbeat lost, "
-        f"{EXIT_INTERRUPTED} SIGINT, {EXIT_TERMINATED} SIGTERM.",
+        epilog="Exit codes: 2 bad arguments, "
+        + ", ".join(f"{c.value} {c.name.lower().replace('_', ' ')}" for c in ControllerExit)
+        + ".",
     )
     parser.add_argument(
         "--controller",
@@ -442,11 +440,11 @@ def main(argv: list[str] | None = None) -> int:
         recorder = StepRecorder(args.out / STEPS_FILE, args.out / EVENTS_FILE)
     except OSError as exc:
         print(f"tiva-controller: error: --out: cannot write {args.out}: {exc}", file=sys.stderr)
-        return EXIT_ERROR
+        return ControllerExit.ERROR
     proc: ControllerProcess | None = None
     link: ControllerLink | None = None
     rerun: SessionRecorder | None = None
-    outcome = Outcome(EXIT_ERROR, "not started")
+    outcome = Outcome(ControllerExit.ERROR, "not started")
     try:
         rerun = SessionRecorder(
             args.recording_dir or args.out, "controller", RecordingOptions.from_args(args)
@@ -471,13 +469,13 @@ def main(argv: list[str] | None = None) -> int:
         print(READY, flush=True)
         outcome = proc.run(signals)
     except BootRefusedError as exc:
-        outcome = Outcome(EXIT_REFUSED, f"refused to start: {exc}")
+        outcome = Outcome(ControllerExit.REFUSED, f"refused to start: {exc}")
     except SdoReadError as exc:
-        outcome = Outcome(EXIT_ERROR, f"boot failed: {exc}")
+        outcome = Outcome(ControllerExit.ERROR, f"boot failed: {exc}")
     except (can.CanError, ValueError, OSError) as exc:
-        outcome = Outcome(EXIT_ERROR, f"{type(exc).__name__}: {exc}")
+        outcome = Outcome(ControllerExit.ERROR, f"{type(exc).__name__}: {exc}")
     except KeyboardInterrupt:  # a SIGINT before the handler was installed
-        outcome = Outcome(EXIT_INTERRUPTED, "SIGINT received")
+        outcome = Outcome(ControllerExit.INTERRUPTED, "SIGINT received")
     finally:
         recorder.close()
         if rerun is not None:

@@ -15,47 +15,12 @@ pumps, BIS monitor) behind three CANopen nodes on one python-can bus (opened by
 - BIS monitor 0x30: NMT, heartbeat, TPDO1..3 BIS_PROC1..3, SDO server of
   ``protocols/eds/bis_monitor.eds``.
 
-The simulation clock (PROTOCOL.md section 6 and the session contract). Lockstep tick t (t in
-whole seconds of simulation time, 1 s per tick):
+The simulation clock, the order of a tick's frames, the start-up handshake, the exit codes and
+the file names are the session contract's (:mod:`protocols.session`); the wait for SIM_ACK(t)
+lasts at most ``--ack-timeout-s`` of wall time, the wait for the controller's first heartbeat
+``--startup-timeout-s``.
 
-1. advance the patient and the devices from t - 1 to t (the pumps deliver the rates they hold
-   over [t - 1, t); at t = 0 nothing advances: the state is zero, BIS = E0);
-2. send SIM_CLOCK(t, lockstep, running);
-3. send, in this order: for pump 0x21 then 0x22 its queued EMCY frames, PUMP_STATUS,
-   PUMP_VOLUME; for the monitor 0x30 BIS_PROC1, BIS_PROC2, BIS_PROC3 (its model raises no
-   EMCY); then the heartbeats of 0x21, 0x22, 0x30. Every periodic frame once per tick;
-4. (the controller runs its tick and answers with PUMP_CMD frames, its heartbeat, SIM_ACK(t));
-5. wait for SIM_ACK(t) for at most ``--ack-timeout-s`` of wall time (a miss is counted and
-   recorded, the tick goes on), serving SDO and NMT meanwhile; apply the PUMP_CMD frames
-   received before that ACK (and the E2E drops among them) in arrival order, at t; write the
-   tick's row; go to t + 1;
-6. after the last tick t_end (a full tick), send SIM_CLOCK(t_end, lockstep, finished) and exit 0.
-
-Where PROTOCOL.md and the contract are silent (written down in the session contract too):
-
-- Start: the nodes boot (boot-up heartbeats, NMT Pre-operational); tick 0 begins once a
-  controller heartbeat (0x701, any state) has been seen, within ``--startup-timeout-s`` of
-  wall time (else exit 4). The controller sends its heartbeat every wall second until it sees
-  SIM_CLOCK(0), so either process may start first.
-- NMT commands, SDO requests and the controller heartbeat take effect on arrival, at the tick's
-  time t; only PUMP_CMD frames wait for the ACK. After NMT Reset node / Reset communication a
-  node sends its boot-up message and its E2E counters restart.
-- PDOs go out in Pre-operational and Operational (PUMP_STATUS Alarms bit6 says "not
-  operational"), none in Stopped, where only the heartbeat is sent and SDO is not served.
-- A pump's EMCY is sent in the tick after its event (a command rejected at SIM_ACK(t) is
-  reported by EMCY 0xFF01 and Alarms bit4 in tick t + 1).
-- Controller heartbeat lost (the consumer heartbeat time of 0x1016:1, 3 s, on the simulation
-  clock: three ticks without one): the pumps' deadman has stopped the infusion at that tick;
-  its frames are sent, its row written, and the process exits with code 3.
-
-Real time (``--mode realtime``): tick t starts at wall time t / speed after tick 0 (monotonic
-clock); SIM_ACK is not awaited; frames take effect when received, at the simulation time of
-their arrival (wall clock scaled by the speed, never past the next tick); the heartbeat loss is
-measured on that same scaled monotonic clock.
-
-Exit codes: 0 end, SIGINT or SIGTERM (the CSV is complete up to the tick in progress);
-3 controller heartbeat lost; 4 no controller at start; 1 bus failure; 2 bad command line. The
-per-step record is ``OUT/emulator.csv`` (one row per tick, flushed per row, the columns of
+The per-step record is ``OUT/emulator.csv`` (one row per tick, flushed per row, the columns of
 :class:`~patient_emulator.emulator_core.EmulatorRecord` plus ``sim_ack_missed``) and
 ``OUT/emulator_summary.json`` (exit reason, ACK misses, receive counts). The same ticks go to
 the session's rerun recording (:mod:`bridge.recording`: ``emulator.rrd`` in ``--recording-dir``,

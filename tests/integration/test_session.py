@@ -26,12 +26,12 @@ import can
 import pytest
 
 from bridge.bus import open_bus
-from bridge.processes.controller import EXIT_PEER_LOST, EXIT_REFUSED
 from bridge.processes.hub import HubProcess
 from controllers.registry import make_controller
 from patient_emulator.models.spec import DEFAULT_COVARIATES, nominal_spec
 from protocols.descriptions import load_dbc
 from protocols.frames import Emcy, Nmt, NmtCommand, SimClock
+from protocols.session import ControllerExit
 from tiva_hil.closed_loop import LoopSettings, run_closed_loop
 
 #: liveness bound for one session (not a speed requirement)
@@ -250,7 +250,7 @@ def test_controller_refuses_a_concentration_mismatch(tmp_path: Path) -> None:
     assert finish(process) == 1
     assert_complete_folder(out)
     summary = json.loads((out / "controller" / "controller.json").read_text())
-    assert summary["exit_code"] == EXIT_REFUSED
+    assert summary["exit_code"] == ControllerExit.REFUSED
     assert (
         "node 0x21, object 0x2001 (concentration in ug/mL): expected 10000, read 20000"
         in summary["reason"]
@@ -335,11 +335,11 @@ def test_killing_the_emulator_is_detected_by_the_controller(tmp_path: Path) -> N
     assert finish(process) == 1
     assert_complete_folder(out, killed="emulator")
     summary = json.loads((out / "controller" / "controller.json").read_text())
-    assert summary["exit_code"] == EXIT_PEER_LOST
+    assert summary["exit_code"] == ControllerExit.PEER_LOST
     assert summary["reason"].startswith("heartbeat lost: 0x21, 0x22, 0x30 silent for 3 s")
     children = session_json(out)["children"]
     assert children["emulator"]["exit_code"] == -signal.SIGKILL
-    assert children["controller"]["exit_code"] == EXIT_PEER_LOST
+    assert children["controller"]["exit_code"] == ControllerExit.PEER_LOST
     assert children["controller"]["signals_sent"] == []  # it stopped by itself
 
 

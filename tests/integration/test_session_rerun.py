@@ -28,13 +28,13 @@ from pathlib import Path
 import pytest
 from rerun.chunk import RrdReader
 
-from bridge.processes.controller import EXIT_INTERRUPTED, EXIT_TERMINATED
 from bridge.processes.emulator import ExitReason
 from bridge.recording import APPLICATION_ID, Paths, pump_paths, session_recording_id
 from controllers.mmpc import grid_thetas
 from controllers.registry import make_controller
 from patient_emulator.models.population import draw_patient
 from protocols.frames import PumpAlarm
+from protocols.session import ControllerExit
 from tests.unit._rrd_read import Column, read_recording, scalars, texts, verify
 from tiva_hil.closed_loop import LoopSettings, run_closed_loop
 from tiva_hil.replay import replay_log
@@ -321,7 +321,9 @@ def test_processes_stopped_by_a_signal_leave_complete_recordings(
     children = json.loads((out / "session.json").read_text())["children"]
     assert children["emulator"]["exit_code"] == ExitReason.STOPPED.code, output
     assert children["controller"]["exit_code"] == (
-        EXIT_INTERRUPTED if controller_signal == signal.SIGINT else EXIT_TERMINATED
+        ControllerExit.INTERRUPTED
+        if controller_signal == signal.SIGINT
+        else ControllerExit.TERMINATED
     ), output
     for side, steps_file in (
         ("emulator", out / "emulator" / "emulator.csv"),
