@@ -19,8 +19,10 @@ end or on Ctrl-C, and leaves a session folder (default ``sessions/<UTC timestamp
 monitor on ptys, each bridged onto the bus by a ``tiva-bridge`` process), in real time at
 ``--speed`` (default 1); ``--speed`` alone runs the CAN session in real time.
 
-The exit code is 0 when both processes finished the session normally, 1 otherwise (their own
-exit codes are in ``session.json``), 130 on Ctrl-C.
+The session's verdict (:mod:`tiva_hil.verdict`: completed, interrupted, safety event, peer lost
+or error, and its cause in words) is printed and written to ``session.json``; the exit code is
+its :attr:`~tiva_hil.verdict.Outcome.exit_code`: 0 for a completed session, 130 on Ctrl-C, 3 a
+safety event, 4 a peer lost, 1 an error.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ from bridge.recording import DEFAULT_CONNECT_URL, check_connect_url
 from controllers.registry import CONTROLLER_NAMES
 from patient_emulator.disturbances import PROFILES
 from tiva_hil.session import SessionConfig, new_session_dir, run_session
+from tiva_hil.verdict import Outcome
 
 #: the controller of the main job: the MMPC (its lockstep session is bit-identical to the
 #: in-process loop; a 10 min session takes about 13 s of wall time here)
@@ -186,12 +189,15 @@ def _main(args: argparse.Namespace) -> int:
     )
     print(f"tiva-hil run: {args.controller}, {args.minutes:g} min, session folder {out_dir}")
     result = run_session(config, sys.argv)
-    for child in (result.controller, result.emulator, *result.gateways):
-        if child is not None:
-            print(f"  {child.name}: exit code {child.exit_code}")
-    if result.error is not None:
-        print(f"tiva-hil run: error: {result.error}", file=sys.stderr)
+    verdict = result.verdict
+    assert verdict is not None
+    for child in result.children:
+        print(f"  {child.name}: exit code {child.exit_code}")
+    stream = (
+        sys.stdout if verdict.outcome in (Outcome.COMPLETED, Outcome.INTERRUPTED) else sys.stderr
+    )
+    print(f"tiva-hil run: {verdict.outcome.value}: {verdict.cause}", file=stream)
+    for event in verdict.safety_events[1:]:
+        print(f"  t = {event['t_s']} s, {event['node_id']}: {event['kind']}: {event['message']}")
     print(f"wrote {out_dir}")
-    if result.interrupted:
-        return 130
-    return 0 if result.ok else 1
+    return verdict.outcome.exit_code

@@ -87,6 +87,7 @@ from protocols.session import (
 )
 from tiva_hil.metrics import induction_metrics
 from tiva_hil.session_plot import plot_session
+from tiva_hil.verdict import Outcome, Verdict, session_verdict
 
 logger = logging.getLogger(__name__)
 
@@ -201,7 +202,7 @@ class ChildResult:
 
 @dataclass(frozen=True)
 class SessionResult:
-    """How a session ended; ``ok`` when both children exited 0."""
+    """How a session ended; ``ok`` when its verdict is a completed session."""
 
     out: Path
     controller: ChildResult | None
@@ -209,17 +210,19 @@ class SessionResult:
     interrupted: bool
     error: str | None = None
     gateways: tuple[ChildResult, ...] = ()
+    verdict: Verdict | None = None
 
     @property
     def ok(self) -> bool:
-        return (
-            not self.interrupted
-            and self.error is None
-            and self.controller is not None
-            and self.controller.exit_code == 0
-            and self.emulator is not None
-            and self.emulator.exit_code == 0
-        )
+        return self.verdict is not None and self.verdict.outcome is Outcome.COMPLETED
+
+    @property
+    def children(self) -> tuple[ChildResult, ...]:
+        return tuple(c for c in (self.controller, self.emulator, *self.gateways) if c is not None)
+
+
+class _Interrupted(Exception):  # noqa: N818 (a signal, not an error)
+    """The session was interrupted while it waited for a child."""
 
 
 def new_session_dir(root: Path, now: dt.datetime) -> Path:
@@ -296,12 +299,22 @@ class _Child:
         self._drain: threading.Thread | None = None
         self.signals_sent: list[str] = []
 
-    def wait_ready(self, timeout_s: float) -> None:
-        """Return once the child printed its ready line; then copy the rest of its stdout."""
+    def wait_ready(self, timeout_s: float, interrupt: _Interrupt | None = None) -> None:
+        """Return once the child printed its ready line; then copy the rest of its stdout.
+
+        Raises
+        ------
+        RuntimeError
+            The child exited first (with its own last words) or was not ready in time.
+        _Interrupted
+            The session was interrupted meanwhile.
+        """
         stdout = self.process.stdout
         assert stdout is not None and self._ready_line is not None
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
+            if interrupt is not None and interrupt.signum is not None:
+                raise _Interrupted
             ready, _, _ = select.select([stdout], [], [], 0.1)
             if ready:
                 text = stdout.readline()
@@ -314,10 +327,24 @@ class _Child:
                 self._log.write(text)
         with contextlib.suppress(subprocess.TimeoutExpired):
             self.process.wait(1.0)
+        if self.process.returncode is not None:
+            raise RuntimeError(
+                f"{self.name} exited with code {self.process.returncode} before it was ready: "
+                f"{self.last_words()} (see {self._log.name})"
+            )
         raise RuntimeError(
             f"{self.name}: no {self._ready_line!r} line within {timeout_s:g} s "
-            f"(exit code {self.process.returncode}; see {self._log.name})"
+            f"(see {self._log.name})"
         )
+
+    def last_words(self) -> str:
+        """The last line the child wrote to its log (its own error message, on a failure)."""
+        self._log.flush()
+        try:
+            lines = Path(self._log.name).read_text(encoding="utf-8").splitlines()
+        except OSError:
+            return "no log"
+        return next((line.strip() for line in reversed(lines) if line.strip()), "nothing logged")
 
     def _copy(self, stdout: IO[str]) -> None:
         with contextlib.suppress(OSError, ValueError):
@@ -489,7 +516,7 @@ def run_session(config: SessionConfig, argv: Sequence[str] | None = None) -> Ses
             bus_args, env = _child_bus(choice, hub)
             try:
                 if config.via == "serial":
-                    emulator = _start_serial_devices(config, bus_args, env, gateways)
+                    emulator = _start_serial_devices(config, bus_args, env, gateways, interrupt)
                 controller = _Child(
                     CONTROLLER_DIR,
                     _controller_command(config, bus_args),
@@ -497,7 +524,7 @@ def run_session(config: SessionConfig, argv: Sequence[str] | None = None) -> Ses
                     out / "controller.log",
                     ready_line=READY,
                 )
-                controller.wait_ready(READY_TIMEOUT_S)
+                controller.wait_ready(READY_TIMEOUT_S, interrupt)
                 if interrupt.signum is None and emulator is None:
                     emulator = _Child(
                         EMULATOR_DIR, _emulator_command(config, bus_args), env, out / "emulator.log"
@@ -509,8 +536,10 @@ def run_session(config: SessionConfig, argv: Sequence[str] | None = None) -> Ses
                     if child is not None:
                         child.stop(config.grace_s)
                         child.close()
+        except _Interrupted:
+            interrupted = True
         except (RuntimeError, OSError, ValueError, can.CanError) as exc:
-            error = f"{type(exc).__name__}: {exc}"
+            error = str(exc) if isinstance(exc, RuntimeError) else f"{type(exc).__name__}: {exc}"
             logger.error("session: %s", error)
     result = SessionResult(
         out,
@@ -520,6 +549,9 @@ def run_session(config: SessionConfig, argv: Sequence[str] | None = None) -> Ses
         error,
         tuple(g.result() for g in gateways),
     )
+    exit_codes = {c.name: c.exit_code for c in result.children}
+    verdict = session_verdict(out, config.minutes * 60.0, exit_codes, interrupted, error)
+    result = dataclasses.replace(result, verdict=verdict)
     _write_session_files(config, result, choice, hub, argv, started_utc, started)
     return result
 
@@ -605,7 +637,11 @@ def _gateway_commands(
 
 
 def _start_serial_devices(
-    config: SessionConfig, bus_args: list[str], env: dict[str, str], gateways: list[_Child]
+    config: SessionConfig,
+    bus_args: list[str],
+    env: dict[str, str],
+    gateways: list[_Child],
+    interrupt: _Interrupt,
 ) -> _Child:
     """The emulator with its devices on ptys, then one gateway per device (each ready)."""
     emulator = _Child(
@@ -615,13 +651,13 @@ def _start_serial_devices(
         config.out / "emulator.log",
         ready_line=READY,
     )
-    emulator.wait_ready(SERIAL_READY_TIMEOUT_S)
+    emulator.wait_ready(SERIAL_READY_TIMEOUT_S, interrupt)
     ports = json.loads((config.out / EMULATOR_DIR / SERIAL_FACES_FILE).read_text(encoding="utf-8"))
     for name, command in _gateway_commands(config, ports, bus_args).items():
         log = config.out / f"{name}.log"
         gateways.append(_Child(name, command, env, log, ready_line=READY))
     for gateway in gateways:  # started together, each waited for
-        gateway.wait_ready(SERIAL_READY_TIMEOUT_S)
+        gateway.wait_ready(SERIAL_READY_TIMEOUT_S, interrupt)
     return emulator
 
 
@@ -690,7 +726,16 @@ def _write_session_files(
     started: float,
 ) -> None:
     out = config.out
+    verdict = result.verdict
     metrics = session_metrics(out)
+    if verdict is not None and not verdict.complete and "induction" in metrics:
+        # a session cut short: its metrics are not those of a full run
+        metrics["induction_of_partial_session"] = metrics.pop("induction")
+        metrics["note"] = (
+            f"partial session: {verdict.simulated_s} of {verdict.planned_s:g} s simulated"
+        )
+    if verdict is not None:
+        metrics = {"complete": verdict.complete, **metrics}
     (out / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + "\n", encoding="utf-8")
     try:
         plot_session(
@@ -717,6 +762,7 @@ def _write_session_files(
         "started_utc": started_utc.isoformat(),
         "wall_time_s": time.monotonic() - started,
         "ok": result.ok,
+        "verdict": None if verdict is None else verdict.as_json(),
         "interrupted": result.interrupted,
         "config": {
             "controller": config.controller,

@@ -425,6 +425,7 @@ class Emulator:
         counts = self.endpoint.counts
         return {
             "exit_reason": reason.name,
+            "reason": reason.value,
             "exit_code": reason.code,
             "last_tick_s": self.core.t_s,
             "mode": self.mode.name,

@@ -436,7 +436,12 @@ def test_a_controller_that_never_gets_ready_still_leaves_session_json(tmp_path: 
     process = start_session(out, minutes=1.0, controller_args=["--heartbeat-timeout-s", "-1"])
     assert finish(process) == 1
     session = session_json(out)
-    assert session["error"].startswith("RuntimeError: controller: no 'READY' line")
+    # the cause is the child's own message, not a timeout
+    cause = "controller exited with code 2 before it was ready: tiva-controller: error: argument "
+    assert session["error"].startswith(cause + "--heartbeat-timeout-s")
+    assert session["verdict"]["outcome"] == "error"
+    assert session["verdict"]["cause"] == session["error"]
+    assert session["ok"] is False
     assert session["children"]["controller"]["exit_code"] == 2  # argparse refused it
     assert "emulator" not in session["children"]
     assert "--heartbeat-timeout-s" in (out / "controller.log").read_text()

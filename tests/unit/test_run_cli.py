@@ -11,6 +11,7 @@ from bridge.recording import DEFAULT_CONNECT_URL
 from tiva_hil import cli
 from tiva_hil import run as run_module
 from tiva_hil.session import SessionConfig, SessionResult
+from tiva_hil.verdict import Outcome, Verdict
 
 
 def _config(monkeypatch: pytest.MonkeyPatch, tmp_path: Path, *args: str) -> SessionConfig:
@@ -18,7 +19,8 @@ def _config(monkeypatch: pytest.MonkeyPatch, tmp_path: Path, *args: str) -> Sess
 
     def fake_run_session(config: SessionConfig, argv: object = None) -> SessionResult:
         seen.append(config)
-        return SessionResult(config.out, None, None, False, "not run (test)", ())
+        verdict = Verdict(Outcome.ERROR, "not run (test)", None, config.minutes * 60.0)
+        return SessionResult(config.out, None, None, False, "not run (test)", (), verdict)
 
     monkeypatch.setattr(run_module, "run_session", fake_run_session)
     cli.main(["run", "--out", str(tmp_path), *args])
