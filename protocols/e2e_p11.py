@@ -11,15 +11,17 @@ Receiver rules, made precise (the choices are listed in ``protocols/README.md``)
 * A frame whose length is not 8 is dropped (``LENGTH_ERROR``), one whose CRC fails is dropped
   (``CRC_ERROR``); neither changes the reference counter. A counter of 15 fails the check of
   ``e2e.p11`` whatever the CRC, so it is a ``CRC_ERROR`` too.
-* ``delta = (counter - reference) mod 15``. In sync: delta 0 is a repeat (``REPEATED``), ignored:
-  not delivered, not a drop; delta 1 is ``OK``; delta 2..3 is ``OK_SOME_LOST`` (delta - 1 frames
-  counted as lost); anything else is ``WRONG_SEQUENCE``: dropped, and the
-  receiver is out of sync. The reference becomes the counter of every CRC-correct frame except
-  repeats (as AUTOSAR's check stores the received counter).
-* Out of sync, a frame is *valid* if its CRC is correct and its delta to the previous
-  CRC-correct frame is 1..3. The first valid frame is dropped (``SYNCING``); the second
-  consecutive valid one re-synchronises the receiver and is delivered. A CRC error, a length
-  error or a wrong sequence in between restarts the count; a repeat neither counts nor breaks.
+* ``delta = (counter - reference) mod 15``, the reference being the counter of the last
+  *accepted* frame. Delta 0 is a repeat (``REPEATED``), ignored: not delivered, not a drop;
+  delta 1 is ``OK``; delta 2..3 is ``OK_SOME_LOST`` (delta - 1 frames counted as lost). Such a
+  frame is accepted whatever came before it: one unexpected frame in the stream (a stray or
+  foreign frame with a valid CRC) is dropped and leaves the sender's stream in sync.
+* Any other delta is ``WRONG_SEQUENCE``: dropped, and its counter starts a *candidate* stream.
+  A frame whose delta to the candidate's latest frame is 1..3 continues it: the first is
+  dropped (``SYNCING``), the second re-synchronises the receiver on the candidate stream
+  (it becomes the reference) and is delivered, so a sender that restarted its counter loses
+  two frames. A CRC or length error restarts that count; a repeat of the candidate's latest
+  frame neither counts nor breaks; a frame that fits neither stream starts a new candidate.
 * A new receiver is in sync with reference 0, the value of a new :class:`E2ECounter`, so the
   first frame of a fresh sender (counter 1) is accepted.
 * ``consecutive_drops`` counts dropped frames since the last delivered one (repeats do not
@@ -170,14 +172,14 @@ class E2EReceiver:
     def reset(self) -> None:
         """Return to the initial state (in sync, reference counter 0) and zero the counts."""
         self._reference = 0
-        self._in_sync = True
+        self._candidate: int | None = None
         self._run = 0
         self._counts = {f.name: 0 for f in dataclasses.fields(E2EStats)}
 
     @property
     def in_sync(self) -> bool:
-        """False between a sequence error and the re-synchronisation."""
-        return self._in_sync
+        """False between a sequence error and the next accepted frame."""
+        return self._candidate is None
 
     @property
     def consecutive_drops(self) -> int:
@@ -231,22 +233,25 @@ class E2EReceiver:
         delta = (counter - self._reference) % _COUNTER_MODULO
         if delta == 0:
             return RxStatus.REPEATED
-        if delta > _MAX_DELTA:
-            self._out_of_sync(counter)
-            return RxStatus.WRONG_SEQUENCE
-        self._reference = counter
-        if not self._in_sync:
-            self._run += 1
-            if self._run < _RESYNC_FRAMES:
-                return RxStatus.SYNCING
-            self._in_sync = True
-            self._run = 0
+        if delta <= _MAX_DELTA:  # the accepted stream goes on, whatever came in between
+            self._reference, self._candidate, self._run = counter, None, 0
+            return self._accepted(delta)
+        if self._candidate is not None:
+            chained = (counter - self._candidate) % _COUNTER_MODULO
+            if chained == 0:
+                return RxStatus.REPEATED
+            if chained <= _MAX_DELTA:  # another stream, consistent with itself
+                self._candidate = counter
+                self._run += 1
+                if self._run < _RESYNC_FRAMES:
+                    return RxStatus.SYNCING
+                self._reference, self._candidate, self._run = counter, None, 0
+                return self._accepted(chained)
+        self._candidate, self._run = counter, 0
+        return RxStatus.WRONG_SEQUENCE
+
+    def _accepted(self, delta: int) -> RxStatus:
         if delta == 1:
             return RxStatus.OK
         self._counts["lost"] += delta - 1
         return RxStatus.OK_SOME_LOST
-
-    def _out_of_sync(self, reference: int) -> None:
-        self._in_sync = False
-        self._run = 0
-        self._reference = reference

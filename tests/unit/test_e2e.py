@@ -211,7 +211,7 @@ def test_delta_2_and_3_are_accepted_and_count_the_lost_frames(lost: int) -> None
 
 
 @pytest.mark.parametrize("start", [0, 5, 13, 14])
-@pytest.mark.parametrize("skipped", range(3, 14))
+@pytest.mark.parametrize("skipped", range(3, 12))
 def test_larger_jump_is_a_sequence_error_then_two_valid_frames_resync(
     start: int, skipped: int
 ) -> None:
@@ -248,13 +248,61 @@ def test_a_new_jump_while_out_of_sync_restarts_from_that_frame() -> None:
     rx, tx = E2EReceiver(COB), Stream()
     rx.check(tx.next())  # 1
     tx.skip(5)
-    assert rx.check(tx.next()) is RxStatus.WRONG_SEQUENCE  # 7
+    assert rx.check(tx.next()) is RxStatus.WRONG_SEQUENCE  # 7: candidate
     assert rx.check(tx.next()) is RxStatus.SYNCING  # 8
-    tx.skip(6)
-    assert rx.check(tx.next()) is RxStatus.WRONG_SEQUENCE  # 0 (delta 7)
-    assert rx.check(tx.next()) is RxStatus.SYNCING
-    assert rx.check(tx.next()) is RxStatus.OK
+    tx.skip(5)
+    assert rx.check(tx.next()) is RxStatus.WRONG_SEQUENCE  # 14: fits neither stream
+    assert rx.check(tx.next()) is RxStatus.SYNCING  # 0
+    assert rx.check(tx.next()) is RxStatus.REPEATED  # 1: the reference's own counter
+    assert rx.check(tx.next()) is RxStatus.OK  # 2: continues the accepted stream
     assert rx.stats.sequence_errors == 2
+
+
+def test_one_unexpected_frame_does_not_desynchronise_the_true_sender() -> None:
+    """A single frame with a valid CRC and a counter jump (a stray or foreign frame) is
+    dropped; the sender's next frame is accepted, so no drop run builds up (protocols/
+    PROTOCOL.md section 3, receiver rules of v1.1; vector: counters 1, 2, 9, 3, 4)."""
+    rx, tx = E2EReceiver(COB), Stream()
+    assert rx.check(tx.next()) is RxStatus.OK  # 1
+    assert rx.check(tx.next()) is RxStatus.OK  # 2
+    stray = Stream()
+    stray.skip(8)
+    assert rx.check(stray.next()) is RxStatus.WRONG_SEQUENCE  # 9, a foreign frame
+    assert rx.consecutive_drops == 1 and not rx.in_sync
+    assert rx.check(tx.next()) is RxStatus.OK  # 3
+    assert rx.consecutive_drops == 0 and rx.in_sync
+    assert rx.check(tx.next()) is RxStatus.OK  # 4
+    assert rx.stats == E2EStats(accepted=4, sequence_errors=1)
+
+
+def test_a_foreign_stream_out_of_the_window_never_makes_a_drop_run() -> None:
+    """A second sender on the same COB-ID, its counters 7 ahead, interleaved frame by frame:
+    every true frame is accepted, so the pump's comm-fault (3 drops in a row) never fires.
+    (A foreign stream inside the window is indistinguishable without authentication.)"""
+    rx, tx, stray = E2EReceiver(COB), Stream(), Stream()
+    stray.skip(7)
+    for _ in range(30):
+        assert rx.check(tx.next()).accepted
+        assert rx.check(stray.next()).dropped
+        assert rx.consecutive_drops == 1
+
+
+def test_a_restarted_sender_resynchronises_after_two_frames() -> None:
+    """Vector: counters 1, 2, then a sender restarted at 9: 9, 10, 11 ->
+    OK, OK, WRONG_SEQUENCE, SYNCING, OK."""
+    rx, tx = E2EReceiver(COB), Stream()
+    statuses = [rx.check(tx.next()) for _ in range(2)]
+    restarted = Stream()
+    restarted.skip(8)
+    statuses += [rx.check(restarted.next()) for _ in range(3)]
+    assert statuses == [
+        RxStatus.OK,
+        RxStatus.OK,
+        RxStatus.WRONG_SEQUENCE,
+        RxStatus.SYNCING,
+        RxStatus.OK,
+    ]
+    assert rx.check(tx.next()) is RxStatus.WRONG_SEQUENCE  # the old stream is gone now
 
 
 def test_consecutive_drops_count_crc_length_sequence_and_sync_drops() -> None:
