@@ -390,3 +390,20 @@ def test_a_counter_of_15_is_dropped_as_a_crc_error() -> None:
     rx = E2EReceiver(COB)
     assert rx.check(frame) is RxStatus.CRC_ERROR
     assert rx.in_sync and rx.consecutive_drops == 1
+
+
+def _frame(counter: int) -> bytes:
+    return PumpCmd(0x21, PumpCommand.KEEPALIVE, 0, counter=counter).encode()
+
+
+@pytest.mark.parametrize(
+    ("counters", "verdicts"),
+    [  # the vectors of PROTOCOL.md section 3, receiver rules 1.1
+        ((1, 2, 9, 3, 4), ("OK", "OK", "WRONG_SEQUENCE", "OK", "OK")),
+        ((1, 2, 9, 10, 11), ("OK", "OK", "WRONG_SEQUENCE", "SYNCING", "OK")),
+        ((1, 2, 9, 3, 10, 4), ("OK", "OK", "WRONG_SEQUENCE", "OK", "WRONG_SEQUENCE", "OK")),
+    ],
+)
+def test_the_receiver_rule_vectors(counters: tuple[int, ...], verdicts: tuple[str, ...]) -> None:
+    rx = E2EReceiver(COB)
+    assert tuple(rx.check(_frame(c)).name for c in counters) == verdicts
