@@ -31,6 +31,7 @@ import canopen
 
 from bridge.node import Endpoint, Received
 from protocols.descriptions import bis_monitor_object_dictionary, pump_object_dictionary
+from protocols.errors import TivaHilError
 from protocols.frames import (
     Frame,
     Heartbeat,
@@ -70,7 +71,7 @@ HEARTBEAT_TIMEOUT_S: Final = 3.0
 SDO_TIMEOUT_S: Final = 1.0
 
 
-class SdoReadError(RuntimeError):
+class SdoReadError(TivaHilError, RuntimeError):
     """An SDO upload failed (abort or no response); names the node and the object."""
 
 

@@ -37,15 +37,19 @@ from typing import Any
 
 import can
 
+from protocols.errors import TivaHilError
 from protocols.frames import SimClock
 from protocols.ids import COB_SIM_CLOCK
 
 __all__ = ["FaultSpec", "FaultyBus", "add_fault_arguments", "wrap_faulty"]
 
+#: a reordered frame waits at most this long for the frame it is to follow, s of wall time
+_REORDER_HOLD_S = 0.02
+
 logger = logging.getLogger(__name__)
 
 
-class FaultSpecError(ValueError):
+class FaultSpecError(TivaHilError, ValueError):
     """A ``--faults`` term that does not parse (names the term and what it accepts)."""
 
 
@@ -150,7 +154,7 @@ class FaultyBus(can.BusABC):  # type: ignore[misc]
         self.sim_t_s = 0.0
         self._burst_left = 0
         self._held: list[tuple[float, can.Message]] = []  # (release wall time, frame)
-        self._reordered: can.Message | None = None
+        self._reordered: tuple[float, can.Message] | None = None
         #: injected faults by kind
         self.injected: Counter[str] = Counter()
         self.channel_info = f"faulty {getattr(bus, 'channel_info', bus)}"
@@ -237,15 +241,19 @@ class FaultyBus(can.BusABC):  # type: ignore[misc]
             self._log("duplicate", msg)
             out.append(msg)
         if self._reordered is not None:
-            out.append(self._reordered)
+            out.append(self._reordered[1])
             self._reordered = None
         elif spec.reorder and rng.random() < spec.reorder:
             self._log("reorder", msg)
-            self._reordered = msg
+            self._reordered = (self._wall() + _REORDER_HOLD_S, msg)
             return out[1:]
         return out
 
     def _release(self) -> None:
+        if self._reordered is not None and self._reordered[0] <= self._wall():
+            # nothing followed it soon: a reordered frame is late, not lost
+            self._bus.send(self._reordered[1])
+            self._reordered = None
         if not self._held:
             return
         now = self._wall()

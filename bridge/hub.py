@@ -47,7 +47,6 @@ import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator
-from types import TracebackType
 from typing import Any, Self
 from urllib.parse import urlparse
 
@@ -67,6 +66,8 @@ from can_remote.server import RemoteServer
 from can_remote.websocket import BINARY as _WS_BINARY
 from can_remote.websocket import WebsocketClosed
 
+from protocols.errors import TivaHilError
+
 logger = logging.getLogger(__name__)
 
 #: the only address the hub listens on
@@ -81,11 +82,11 @@ STOP_TIMEOUT_S = 5.0
 _LOOPBACK_NAMES = frozenset({"localhost"})
 
 
-class HubStartError(can.CanInitializationError):
+class HubStartError(TivaHilError, can.CanInitializationError):
     """The hub could not be started, or did not accept connections in time."""
 
 
-class NonLoopbackHostError(ValueError):
+class NonLoopbackHostError(TivaHilError, ValueError):
     """A host that is not on the loopback interface was given for bus traffic."""
 
 
@@ -723,7 +724,23 @@ class _HubServer(RemoteServer):  # type: ignore[misc]
                 connection.shutdown(socket.SHUT_RDWR)
 
 
-class Hub:
+class Startable:
+    """Started and stopped by a ``with`` block (:class:`Hub`, the hub process)."""
+
+    def start(self) -> Self:
+        raise NotImplementedError
+
+    def stop(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+class Hub(Startable):
     """The hub in a thread of this process.
 
     Parameters
@@ -821,14 +838,3 @@ class Hub:
         if thread is not None:
             thread.join()
         logger.info("hub: stopped (port %d)", server.server_port)
-
-    def __enter__(self) -> Self:
-        return self.start()
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.stop()

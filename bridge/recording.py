@@ -13,9 +13,9 @@ time, a timestamp: the epoch read once when the recorder opens, advanced by the 
 so it never jumps back and the two processes' timelines compare to within a clock read). rerun's
 own ``log_tick`` and ``log_time`` timelines are off.
 
-Logging is per step, through typed methods (:meth:`SessionRecorder.log_emulator_step`,
-:meth:`SessionRecorder.log_controller_step`, :meth:`SessionRecorder.log_controller_output`,
-:meth:`SessionRecorder.log_event`). Scalars are buffered and sent as columns
+Logging is per step: a record as its type describes it (:meth:`SessionRecorder.log_record`,
+the processes' ``EmulatorRecord`` and ``ControllerStep``), by entity path or by keyword, and
+events (:meth:`SessionRecorder.log_event`). Scalars are buffered and sent as columns
 (``send_columns``) every ``flush_every_steps`` steps or ``flush_interval_s`` of wall time,
 on :meth:`SessionRecorder.flush` and on close; events, pump states and solver status changes
 are logged at once. Unbatched mode (``batched=False``) logs every scalar with ``log`` instead
@@ -31,8 +31,8 @@ every recorder and raises ``SystemExit(143)``. A signal that arrives while a ste
 logged is handled when that call returns, so a step is either wholly recorded or not at all.
 The recorder is meant to be used from one thread (the process's loop).
 
-Entity paths (the constants below, one source of truth for the loggers, the blueprint, the
-replay and the tests)::
+Entity paths (the constants below, for the blueprint and the tests; the records' ``ENTITIES``,
+which the replay maps frames with, name the same)::
 
     bis/true  bis/measured  bis/filtered  bis/reference  bis/target_band     BIS (0-100)
     monitor/bis  monitor/sqi_pct  monitor/bis_valid                          the monitor's output
@@ -61,7 +61,7 @@ import time
 import uuid
 import warnings
 import weakref
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
@@ -562,6 +562,26 @@ def _state_name(state: object) -> str:
     return str(name if name is not None else state)
 
 
+#: the value of one scalar entity: a number, the numbers of a multi-series entity, or None
+_Value = float | Sequence[float] | None
+#: a record's field in uL, uL/h or s is logged in mL, mL/h or ms
+_TO_ENTITY_UNIT: Final[dict[str, Callable[[float], float]]] = {
+    "uL": lambda v: float(v) / 1000.0,
+    "uL/h": lambda v: float(v) / 1000.0,
+    "s": lambda v: float(v) * 1e3,
+}
+_THETA_TRUE: Final = (Paths.THETA_C50P_TRUE, Paths.THETA_C50R_TRUE, Paths.THETA_GAMMA_TRUE)
+
+
+def _row(value: _Value) -> float | tuple[float, ...] | None:
+    """The row of one scalar entity: a float, the floats of a multi-series entity, or None."""
+    if value is None:
+        return None
+    if isinstance(value, Sequence) or (isinstance(value, np.ndarray) and value.ndim):
+        return tuple(map(float, value))
+    return float(value)
+
+
 class SessionRecorder:
     """One process's part of a session recording (see the module docstring).
 
@@ -755,14 +775,16 @@ class SessionRecorder:
             self._set_time()
         self._stream.log(path, rr.StateChange(state=name))
 
-    def _alarm_event(self, drug: str, alarms: int) -> None:
-        """A TextLog when a pump's alarm bits change (WARN if any bit but "not operational")."""
-        if self._last_alarms.get(drug, 0) == alarms:
+    def _alarm_event(self, path: str, alarms: int) -> None:
+        """A TextLog when the bits of ``pumps/<drug>/alarms`` change (WARN if any bit but "not
+        operational")."""
+        if self._last_alarms.get(path, 0) == alarms:
             return
-        self._last_alarms[drug] = alarms
+        self._last_alarms[path] = alarms
         names = "|".join(a.name or "" for a in PumpAlarm(alarms)) or "none"
         level = "WARN" if alarms & ~int(PumpAlarm.NOT_OPERATIONAL) else "INFO"
         self._set_time()
+        drug = path.split("/")[1]
         self._stream.log(
             Paths.events(self.side), rr.TextLog(f"{drug} pump alarms: {names}", level=level)
         )
@@ -819,6 +841,104 @@ class SessionRecorder:
 
     # ------------------------------------------------------------------ public logging
 
+    def log_values(
+        self,
+        t_s: float,
+        scalars: Mapping[str, _Value],
+        *,
+        states: Mapping[str, object] | None = None,
+        alarms: Mapping[str, int] | None = None,
+        wall_time_s: float | None = None,
+    ) -> None:
+        """Log the step at simulation time ``t_s`` (s) by entity path (``None``: no row):
+        ``scalars`` (a number, or the numbers of a multi-series entity), ``states`` (pump
+        states and solver status: ``protocols.PumpState``, any object with a ``name``, or a
+        string; a StateChange when one changes) and PUMP_STATUS ``alarms`` bits on
+        ``pumps/<drug>/alarms`` (a scalar, and an event when they change: WARN when a bit other
+        than "not operational" is set). ``wall_time_s``: s since the epoch (default: the
+        recorder's monotonic wall clock)."""
+
+        def body() -> None:
+            if not self._begin(t_s, wall_time_s):
+                return
+            for path, value in scalars.items():
+                self._scalar(path, _row(value))
+            for path, bits in (alarms or {}).items():
+                self._scalar(path, float(int(bits)))
+                self._alarm_event(path, int(bits))
+            for path, state in (states or {}).items():
+                self._state(path, state)
+            self._end_step()
+
+        self._guarded(body)
+
+    def log_record(
+        self,
+        record: Any,
+        extra: Mapping[str, _Value] | None = None,
+        *,
+        wall_time_s: float | None = None,
+    ) -> None:
+        """Log one tick's record at ``record.t_s`` as its type describes it: every
+        ``(field, unit, entity path, how)`` of ``record.ENTITIES`` (how: "scalar", "state" or
+        "alarms", as :meth:`log_values` takes them; uL, uL/h and s are logged in mL, mL/h and
+        ms), then the ``extra`` values by entity path (they replace the record's)."""
+        logged: dict[str, dict[str, Any]] = {"scalar": {}, "state": {}, "alarms": {}}
+        for name, unit, path, how in record.ENTITIES:
+            value, convert = getattr(record, name), _TO_ENTITY_UNIT.get(unit)
+            logged[how][path] = value if value is None or convert is None else convert(value)
+        scalars, states, alarms = logged.values()
+        scalars.update(extra or {})
+        self.log_values(record.t_s, scalars, states=states, alarms=alarms, wall_time_s=wall_time_s)
+
+    def log_emulator_record(
+        self,
+        record: Any,
+        *,
+        theta_true: tuple[float, float, float],
+        wall_time_s: float | None = None,
+    ) -> None:
+        """:meth:`log_record` of a ``patient_emulator.emulator_core.EmulatorRecord`` and the
+        patient's (C50p ug/mL, C50r ng/mL, gamma)."""
+        theta = dict(zip(_THETA_TRUE, theta_true, strict=True))
+        self.log_record(record, theta, wall_time_s=wall_time_s)
+
+    def log_controller_tick(
+        self,
+        step: Any,
+        events: Iterable[Any] = (),
+        *,
+        diagnostics: Any = None,
+        step_time_s: float | None = None,
+        wall_time_s: float | None = None,
+    ) -> None:
+        """:meth:`log_record` of a ``controllers.supervisor.ControllerStep`` (its held values on
+        every tick), the BIS target band and, on the ticks where the controller ran, the step
+        time (``step_time_s`` if given) and the criterion and predicted BIS of its
+        ``diagnostics`` (not in the step); its ``SupervisorEvent`` s as TextLog (warnings for
+        holds, clamps, alarms, EMCY, unacknowledged commands and fallbacks)."""
+        ran = bool(step.controller_ran)
+        d = diagnostics if ran else None
+        extra: dict[str, _Value] = {
+            Paths.BIS_TARGET_BAND: BIS_TARGET_BAND,
+            Paths.CRITERION: None if d is None else d.criterion,
+            Paths.PREDICTED_BIS: None if d is None else d.predicted_bis,
+        }
+        if step_time_s is not None or not ran:  # the step's held solve time is not logged
+            extra[Paths.STEP_TIME_MS] = None if step_time_s is None else float(step_time_s) * 1e3
+        self.log_record(step, extra, wall_time_s=wall_time_s)
+        for e in events:
+            kind = getattr(e.kind, "value", str(e.kind))
+            warn = kind in _WARN_EVENTS or (
+                kind == "controller" and e.message.startswith(("fallback", "invalid"))
+            )
+            self.log_event(
+                e.t_s,
+                f"{kind} 0x{e.node_id:02X}: {e.message}",
+                level="WARN" if warn else "INFO",
+                wall_time_s=wall_time_s,
+            )
+
     def log_emulator_step(
         self,
         t_s: float,
@@ -844,82 +964,35 @@ class SessionRecorder:
         remifentanil_volume_infused_ml: float | None = None,
         wall_time_s: float | None = None,
     ) -> None:
-        """Log one emulator tick.
-
-        Parameters
-        ----------
-        t_s
-            Simulation time of the tick, s.
-        bis_true
-            The patient's BIS (before measurement noise and the monitor).
-        ce_propofol_ug_ml, cp_propofol_ug_ml, ce_remifentanil_ng_ml, cp_remifentanil_ng_ml
-            Effect-site and plasma concentrations, ug/mL (propofol) and ng/mL (remifentanil).
-        theta_true
-            The patient's (C50p ug/mL, C50r ng/mL, gamma).
-        delivered_propofol_mg_s, delivered_remifentanil_ug_s
-            Drug rates delivered over the last tick, mg/s and ug/s.
-        delivered_propofol_ml_h, delivered_remifentanil_ml_h
-            The same as volume rates, mL/h.
-        propofol_state, remifentanil_state
-            Pump states (``protocols.PumpState`` or any object with a ``name``, or a string):
-            a StateChange is logged when it changes.
-        propofol_alarms, remifentanil_alarms
-            PUMP_STATUS alarm bitfields (``protocols.PumpAlarm`` or int); a change is also an
-            event (WARN when a bit other than "not operational" is set).
-        monitor_bis
-            The BIS the monitor sends (0.1 quantised), ``None`` when it marks it invalid.
-        sqi_pct
-            Signal quality index, %, ``None`` when not available.
-        bis_valid
-            The monitor's "BIS valid" flag.
-        propofol_volume_infused_ml, remifentanil_volume_infused_ml
-            Volume infused since the last reset, mL (optional).
-        wall_time_s
-            Wall time in s since the epoch (default: the recorder's monotonic wall clock).
-        """
-
-        def body() -> None:
-            if not self._begin(t_s, wall_time_s):
-                return
-            s = self._scalar
-            s(Paths.BIS_TRUE, float(bis_true))
-            s(Paths.CE_PROPOFOL_UG_ML, float(ce_propofol_ug_ml))
-            s(Paths.CP_PROPOFOL_UG_ML, float(cp_propofol_ug_ml))
-            s(Paths.CE_REMIFENTANIL_NG_ML, float(ce_remifentanil_ng_ml))
-            s(Paths.CP_REMIFENTANIL_NG_ML, float(cp_remifentanil_ng_ml))
-            s(Paths.THETA_C50P_TRUE, float(theta_true[0]))
-            s(Paths.THETA_C50R_TRUE, float(theta_true[1]))
-            s(Paths.THETA_GAMMA_TRUE, float(theta_true[2]))
-            s(Paths.DELIVERED_PROPOFOL_MG_S, float(delivered_propofol_mg_s))
-            s(Paths.DELIVERED_REMIFENTANIL_UG_S, float(delivered_remifentanil_ug_s))
-            s(Paths.MONITOR_BIS, None if monitor_bis is None else float(monitor_bis))
-            s(Paths.MONITOR_SQI_PCT, None if sqi_pct is None else float(sqi_pct))
-            s(Paths.MONITOR_BIS_VALID, 1.0 if bis_valid else 0.0)
-            for drug, ml_h, state, alarms, volume in (
-                (
-                    "propofol",
-                    delivered_propofol_ml_h,
-                    propofol_state,
-                    propofol_alarms,
-                    propofol_volume_infused_ml,
-                ),
-                (
-                    "remifentanil",
-                    delivered_remifentanil_ml_h,
-                    remifentanil_state,
-                    remifentanil_alarms,
-                    remifentanil_volume_infused_ml,
-                ),
-            ):
-                p = pump_paths(drug)
-                s(p.delivered_ml_h, float(ml_h))
-                s(p.alarms, float(int(alarms)))
-                s(p.volume_infused_ml, None if volume is None else float(volume))
-                self._state(p.state, state)
-                self._alarm_event(drug, int(alarms))
-            self._end_step()
-
-        self._guarded(body)
+        """Log one emulator tick by keyword, in the entities' units, states and alarms as
+        :meth:`log_values` does: the patient's BIS (before the noise and the monitor) and theta,
+        what was delivered over the last tick, the monitor's BIS (``None`` when it marks it
+        invalid); the volumes infused since the last reset are optional."""
+        p, r = pump_paths("propofol"), pump_paths("remifentanil")
+        scalars: dict[str, _Value] = {
+            Paths.BIS_TRUE: bis_true,
+            Paths.CE_PROPOFOL_UG_ML: ce_propofol_ug_ml,
+            Paths.CP_PROPOFOL_UG_ML: cp_propofol_ug_ml,
+            Paths.CE_REMIFENTANIL_NG_ML: ce_remifentanil_ng_ml,
+            Paths.CP_REMIFENTANIL_NG_ML: cp_remifentanil_ng_ml,
+            **dict(zip(_THETA_TRUE, theta_true, strict=True)),
+            Paths.DELIVERED_PROPOFOL_MG_S: delivered_propofol_mg_s,
+            Paths.DELIVERED_REMIFENTANIL_UG_S: delivered_remifentanil_ug_s,
+            Paths.MONITOR_BIS: monitor_bis,
+            Paths.MONITOR_SQI_PCT: sqi_pct,
+            Paths.MONITOR_BIS_VALID: bis_valid,
+            p.delivered_ml_h: delivered_propofol_ml_h,
+            r.delivered_ml_h: delivered_remifentanil_ml_h,
+            p.volume_infused_ml: propofol_volume_infused_ml,
+            r.volume_infused_ml: remifentanil_volume_infused_ml,
+        }
+        self.log_values(
+            t_s,
+            scalars,
+            states={p.state: propofol_state, r.state: remifentanil_state},
+            alarms={p.alarms: propofol_alarms, r.alarms: remifentanil_alarms},
+            wall_time_s=wall_time_s,
+        )
 
     def log_controller_step(
         self,
@@ -940,69 +1013,30 @@ class SessionRecorder:
         step_time_s: float | None = None,
         wall_time_s: float | None = None,
     ) -> None:
-        """Log one controller tick (``None``: not measured, or not this controller's).
-
-        Parameters
-        ----------
-        t_s
-            Simulation time of the tick, s.
-        bis_measured
-            The BIS the controller received (``None``: invalid or stale).
-        propofol_mg_s, remifentanil_ug_s
-            The commanded drug rates, mg/s and ug/s.
-        propofol_ml_h, remifentanil_ml_h
-            The commanded pump rates (after rounding and the clamp), mL/h.
-        bis_filtered
-            BIS of the estimated state.
-        y_ref
-            The internal BIS reference the optimiser tracked.
-        model_index, theta
-            Selected model (MMPC grid index) and its (C50p ug/mL, C50r ng/mL, gamma).
-        criterion
-            The model-matching criterion of every model (MMPC: 45 values).
-        predicted_bis
-            BIS predicted over the horizon (N values, one controller step apart).
-        solver_status
-            The solver's status text: a StateChange is logged when it changes.
-        step_time_s
-            Duration of the controller step, s (wall time); logged in ms.
-        wall_time_s
-            Wall time in s since the epoch (default: the recorder's monotonic wall clock).
-        """
-
-        def body() -> None:
-            if not self._begin(t_s, wall_time_s):
-                return
-            s = self._scalar
-            s(Paths.BIS_MEASURED, None if bis_measured is None else float(bis_measured))
-            s(Paths.BIS_FILTERED, None if bis_filtered is None else float(bis_filtered))
-            s(Paths.BIS_REFERENCE, None if y_ref is None else float(y_ref))
-            s(Paths.BIS_TARGET_BAND, BIS_TARGET_BAND)
-            s(Paths.COMMANDED_PROPOFOL_MG_S, float(propofol_mg_s))
-            s(Paths.COMMANDED_REMIFENTANIL_UG_S, float(remifentanil_ug_s))
-            s(
-                pump_paths("propofol").commanded_ml_h,
-                None if propofol_ml_h is None else float(propofol_ml_h),
-            )
-            s(
-                pump_paths("remifentanil").commanded_ml_h,
-                None if remifentanil_ml_h is None else float(remifentanil_ml_h),
-            )
-            s(Paths.MODEL_INDEX, None if model_index is None else float(model_index))
-            if theta is not None:
-                s(Paths.THETA_C50P_ESTIMATE, float(theta[0]))
-                s(Paths.THETA_C50R_ESTIMATE, float(theta[1]))
-                s(Paths.THETA_GAMMA_ESTIMATE, float(theta[2]))
-            s(Paths.CRITERION, None if criterion is None else tuple(map(float, criterion)))
-            s(
-                Paths.PREDICTED_BIS,
-                None if predicted_bis is None else tuple(map(float, predicted_bis)),
-            )
-            s(Paths.STEP_TIME_MS, None if step_time_s is None else float(step_time_s) * 1e3)
-            self._state(Paths.SOLVER_STATUS, solver_status)
-            self._end_step()
-
-        self._guarded(body)
+        """Log one controller tick by keyword (``None``: not measured, or not this controller's),
+        in the entities' units but ``step_time_s`` (s, logged in ms): ``y_ref`` is the BIS
+        reference the optimiser tracked, ``criterion`` that of every model (MMPC: 45 values),
+        ``predicted_bis`` the BIS over the horizon (one step apart); the target band always."""
+        scalars: dict[str, _Value] = {
+            Paths.BIS_MEASURED: bis_measured,
+            Paths.BIS_FILTERED: bis_filtered,
+            Paths.BIS_REFERENCE: y_ref,
+            Paths.BIS_TARGET_BAND: BIS_TARGET_BAND,
+            Paths.COMMANDED_PROPOFOL_MG_S: propofol_mg_s,
+            Paths.COMMANDED_REMIFENTANIL_UG_S: remifentanil_ug_s,
+            pump_paths("propofol").commanded_ml_h: propofol_ml_h,
+            pump_paths("remifentanil").commanded_ml_h: remifentanil_ml_h,
+            Paths.MODEL_INDEX: model_index,
+            Paths.THETA_C50P_ESTIMATE: None if theta is None else theta[0],
+            Paths.THETA_C50R_ESTIMATE: None if theta is None else theta[1],
+            Paths.THETA_GAMMA_ESTIMATE: None if theta is None else theta[2],
+            Paths.CRITERION: criterion,
+            Paths.PREDICTED_BIS: predicted_bis,
+            Paths.STEP_TIME_MS: None if step_time_s is None else float(step_time_s) * 1e3,
+        }
+        self.log_values(
+            t_s, scalars, states={Paths.SOLVER_STATUS: solver_status}, wall_time_s=wall_time_s
+        )
 
     def log_controller_output(
         self,
@@ -1044,94 +1078,6 @@ class SessionRecorder:
                 event.t_s, f"{kind}: {event.message}", level=level, wall_time_s=wall_time_s
             )
 
-    def log_emulator_record(
-        self,
-        record: Any,
-        *,
-        theta_true: tuple[float, float, float],
-        wall_time_s: float | None = None,
-    ) -> None:
-        """:meth:`log_emulator_step` from a ``patient_emulator.emulator_core.EmulatorRecord``
-        (its ``bis_measured`` is the monitor's BIS, volumes in uL become mL) and the patient's
-        (C50p ug/mL, C50r ng/mL, gamma)."""
-        r = record
-        self.log_emulator_step(
-            r.t_s,
-            bis_true=r.bis_true,
-            ce_propofol_ug_ml=r.ce_propofol_ug_ml,
-            cp_propofol_ug_ml=r.cp_propofol_ug_ml,
-            ce_remifentanil_ng_ml=r.ce_remifentanil_ng_ml,
-            cp_remifentanil_ng_ml=r.cp_remifentanil_ng_ml,
-            theta_true=theta_true,
-            delivered_propofol_mg_s=r.delivered_propofol_mg_s,
-            delivered_remifentanil_ug_s=r.delivered_remifentanil_ug_s,
-            delivered_propofol_ml_h=r.delivered_propofol_ml_h,
-            delivered_remifentanil_ml_h=r.delivered_remifentanil_ml_h,
-            propofol_state=r.propofol_state,
-            remifentanil_state=r.remifentanil_state,
-            propofol_alarms=r.propofol_alarms,
-            remifentanil_alarms=r.remifentanil_alarms,
-            monitor_bis=r.bis_measured,
-            sqi_pct=r.sqi_pct,
-            bis_valid=r.bis_valid,
-            propofol_volume_infused_ml=r.propofol_infused_ul / 1000.0,
-            remifentanil_volume_infused_ml=r.remifentanil_infused_ul / 1000.0,
-            wall_time_s=wall_time_s,
-        )
-
-    def log_controller_tick(
-        self,
-        step: Any,
-        events: Iterable[Any] = (),
-        *,
-        diagnostics: Any = None,
-        step_time_s: float | None = None,
-        wall_time_s: float | None = None,
-    ) -> None:
-        """:meth:`log_controller_step` from a ``controllers.supervisor.ControllerStep`` and its
-        ``SupervisorEvent`` s (as TextLog; warnings for holds, clamps, alarms, EMCY, unacknowledged
-        commands and fallbacks).
-
-        ``diagnostics`` is the controller's ``Diagnostics`` of this tick when it ran (the
-        criterion and the predicted BIS are not in the step); ``step_time_s`` defaults to the
-        step's ``solve_time_s`` on ticks where the controller ran. Held values (theta, model,
-        filtered BIS, reference) are logged on every tick, as the step carries them.
-        """
-        st = step
-        ran = bool(st.controller_ran)
-        d = diagnostics if ran else None
-        theta = None
-        if st.theta_c50p_ug_ml is not None:
-            theta = (st.theta_c50p_ug_ml, st.theta_c50r_ng_ml, st.theta_gamma)
-        self.log_controller_step(
-            st.t_s,
-            bis_measured=st.bis,
-            propofol_mg_s=st.propofol_mg_s,
-            remifentanil_ug_s=st.remifentanil_ug_s,
-            propofol_ml_h=st.propofol_rate_ul_h / 1000.0,
-            remifentanil_ml_h=st.remifentanil_rate_ul_h / 1000.0,
-            bis_filtered=st.bis_filtered,
-            y_ref=st.y_ref,
-            model_index=st.model_index,
-            theta=theta,
-            criterion=None if d is None else d.criterion,
-            predicted_bis=None if d is None else d.predicted_bis,
-            solver_status=st.solver_status,
-            step_time_s=step_time_s if step_time_s is not None or not ran else st.solve_time_s,
-            wall_time_s=wall_time_s,
-        )
-        for e in events:
-            kind = getattr(e.kind, "value", str(e.kind))
-            warn = kind in _WARN_EVENTS or (
-                kind == "controller" and e.message.startswith(("fallback", "invalid"))
-            )
-            self.log_event(
-                e.t_s,
-                f"{kind} 0x{e.node_id:02X}: {e.message}",
-                level="WARN" if warn else "INFO",
-                wall_time_s=wall_time_s,
-            )
-
     def log_event(
         self,
         t_s: float,
@@ -1141,21 +1087,9 @@ class SessionRecorder:
         source: str | None = None,
         wall_time_s: float | None = None,
     ) -> None:
-        """Log a text event (alarm, fallback, model switch, bad frame) on ``events/<source>``.
-
-        Parameters
-        ----------
-        t_s
-            Simulation time, s.
-        text
-            What happened.
-        level
-            TRACE, DEBUG, INFO, WARN, ERROR or CRITICAL.
-        source
-            Default: the recorder's side.
-        wall_time_s
-            Wall time in s since the epoch (default: the recorder's monotonic wall clock).
-        """
+        """Log a text event (alarm, fallback, model switch, bad frame) at simulation time ``t_s``
+        (s) on ``events/<source>`` (default: the recorder's side); ``level``: TRACE, DEBUG, INFO,
+        WARN, ERROR or CRITICAL; ``wall_time_s`` as :meth:`log_values` takes it."""
         if level not in _TEXT_LEVELS:
             raise ValueError(f"level: {level!r} is not one of {list(_TEXT_LEVELS)}")
 
@@ -1164,27 +1098,5 @@ class SessionRecorder:
                 return
             self._set_time()
             self._stream.log(Paths.events(source or self.side), rr.TextLog(text, level=level))
-
-        self._guarded(body)
-
-    def log_replay_frame(
-        self,
-        t_s: float,
-        values: dict[str, float | None],
-        *,
-        states: dict[str, object] | None = None,
-        wall_time_s: float | None = None,
-    ) -> None:
-        """Log what one decoded frame says: scalars by entity path (``None`` skipped) and
-        states by entity path (StateChange when changed). For ``tiva-hil replay``."""
-
-        def body() -> None:
-            if not self._begin(t_s, wall_time_s):
-                return
-            for path, value in values.items():
-                self._scalar(path, None if value is None else float(value))
-            for path, state in (states or {}).items():
-                self._state(path, state)
-            self._end_step()
 
         self._guarded(body)

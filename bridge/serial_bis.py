@@ -26,9 +26,10 @@ from dataclasses import dataclass
 
 import serial
 
-from bridge.serial_port import open_8n1
+from bridge.serial_port import PORT_ERRORS, SerialDriver
 from protocols import bis_vista
 from protocols.bis_vista import Directive, ProcessedVariables, VistaError, VistaMessage
+from protocols.errors import TivaHilError
 
 __all__ = [
     "BisCommError",
@@ -40,7 +41,7 @@ __all__ = [
 _READ_MAX = 4096
 
 
-class BisCommError(TimeoutError):
+class BisCommError(TivaHilError, TimeoutError):
     """The port failed (unplugged, closed) or cannot be opened."""
 
 
@@ -93,18 +94,22 @@ class BisDriverCounters:
     discarded_bytes: int = 0
 
 
-class BisVistaDriver:
+class BisVistaDriver(SerialDriver):
     """A BIS Vista monitor's processed-variables stream on a pyserial port.
 
     Parameters
     ----------
     port : serial.SerialBase
-        An open port (see :meth:`open`).
+        An open port (see :meth:`open`: 57600 8N1).
     silence_timeout_s : float
         :meth:`is_silent` is True after this long without a reading, s (> 0).
     clock : callable
         Monotonic time in s.
     """
+
+    BAUD_RATE = bis_vista.BAUD_RATE
+    OPEN_TIMEOUT_S = 0.0
+    COMM_ERROR = BisCommError
 
     def __init__(
         self,
@@ -124,34 +129,13 @@ class BisVistaDriver:
         self._other_messages = 0
         self._last_valid_s = clock()
 
-    @classmethod
-    def open(cls, url: str, **kwargs: object) -> BisVistaDriver:
-        """Open ``url`` at 57600 8N1 and return a driver on it.
-
-        Raises
-        ------
-        BisCommError
-            If the port cannot be opened.
-        """
-        port = open_8n1(url, bis_vista.BAUD_RATE, 0.0, BisCommError)
-        try:
-            return cls(port, **kwargs)  # type: ignore[arg-type]
-        except BaseException:
-            port.close()
-            raise
-
     @property
     def counters(self) -> BisDriverCounters:
-        parsed = self._parser.counters
-        return BisDriverCounters(
+        return self._counters(
+            BisDriverCounters,
             readings=self._readings,
             bad_messages=self._bad_messages,
             other_messages=self._other_messages,
-            bad_checksum=parsed.bad_checksum,
-            bad_frame=parsed.bad_frame,
-            truncated=parsed.truncated,
-            resyncs=parsed.resyncs,
-            discarded_bytes=parsed.discarded_bytes,
         )
 
     @property
@@ -179,8 +163,7 @@ class BisVistaDriver:
             data = self._port.read(1)
             if data:
                 data += self._port.read(min(self._port.in_waiting, _READ_MAX))
-        except (serial.SerialException, OSError, TypeError, AttributeError) as error:
-            # pyserial raises TypeError/AttributeError from a port closed under it
+        except PORT_ERRORS as error:
             raise BisCommError(f"BIS port failed ({error})") from error
         return self.feed(data)
 
@@ -206,13 +189,3 @@ class BisVistaDriver:
                 BisReading(self._last_valid_s, packet.packet_number, message.sequence, values)
             )
         return readings
-
-    def close(self) -> None:
-        """Close the port (idempotent)."""
-        self._port.close()
-
-    def __enter__(self) -> BisVistaDriver:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

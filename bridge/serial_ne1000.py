@@ -49,13 +49,14 @@ from typing import NoReturn, TypeVar
 
 import serial
 
-from bridge.serial_port import open_8n1
+from bridge.serial_port import PORT_ERRORS, SerialDriver
 from protocols import ne1000
+from protocols.errors import TivaHilError
 from protocols.ne1000 import (
     AlarmCode,
     ErrorCode,
+    Ne1000Status,
     PumpDirection,
-    PumpStatus,
     RateUnit,
     Reply,
     VolumeUnit,
@@ -73,12 +74,12 @@ __all__ = [
 ]
 
 #: Status characters of a pump that is pumping.
-RUNNING = frozenset({PumpStatus.INFUSING, PumpStatus.WITHDRAWING, PumpStatus.PURGING})
+RUNNING = frozenset({Ne1000Status.INFUSING, Ne1000Status.WITHDRAWING, Ne1000Status.PURGING})
 _POLL_S = 0.01
 _T = TypeVar("_T")
 
 
-class Ne1000DriverError(Exception):
+class Ne1000DriverError(TivaHilError):
     """Base class of the driver's errors."""
 
 
@@ -89,7 +90,7 @@ class Ne1000CommError(Ne1000DriverError, TimeoutError):
 class Ne1000RejectedError(Ne1000DriverError, ValueError):
     """The pump answered a command with an error reply (``code``)."""
 
-    def __init__(self, command: str, code: ErrorCode, status: PumpStatus) -> None:
+    def __init__(self, command: str, code: ErrorCode, status: Ne1000Status) -> None:
         self.command = command
         self.code = code
         self.status = status
@@ -203,13 +204,14 @@ def quantise_rate_ul_h(rate_ul_h: int, unit: RateUnit = RateUnit.ML_H) -> tuple[
     return value, ne1000.decode_rate(value, unit)
 
 
-class Ne1000Driver:
+class Ne1000Driver(SerialDriver):
     """An NE-1000 pump in safe mode on a pyserial port.
 
     Parameters
     ----------
     port : serial.SerialBase
-        An open port (see :meth:`open`); its timeout is set to a short poll interval.
+        An open port (see :meth:`open`: 9600 8N1; call :meth:`start` next); its timeout is set
+        to a short poll interval.
     address : int
         Pump address 0..99.
     safe_timeout_s : int
@@ -227,6 +229,10 @@ class Ne1000Driver:
     clock : callable
         Monotonic time in s (event times, keep-alive schedule).
     """
+
+    BAUD_RATE = ne1000.BAUD_RATE
+    OPEN_TIMEOUT_S = _POLL_S
+    COMM_ERROR = Ne1000CommError
 
     def __init__(
         self,
@@ -269,37 +275,17 @@ class Ne1000Driver:
         self._counts = {f.name: 0 for f in fields(Ne1000DriverCounters)}
         self._events: list[Ne1000AlarmEvent] = []
         self._last_exchange_s: float | None = None
-        self._last_status: PumpStatus | None = None
+        self._last_status: Ne1000Status | None = None
         self._comm_fault = False
         self._keepalive_thread: threading.Thread | None = None
         self._keepalive_stop = threading.Event()
         self.keepalive_error: Ne1000DriverError | None = None
 
-    @classmethod
-    def open(cls, url: str, **kwargs: object) -> Ne1000Driver:
-        """Open ``url`` at 9600 8N1 and return a driver on it (call :meth:`start` next).
-
-        Raises
-        ------
-        Ne1000CommError
-            If the port cannot be opened.
-        """
-        port = open_8n1(url, ne1000.BAUD_RATE, _POLL_S, Ne1000CommError)
-        try:
-            return cls(port, **kwargs)  # type: ignore[arg-type]
-        except BaseException:
-            port.close()
-            raise
-
     # ---------------------------------------------------------------- state
 
     @property
     def counters(self) -> Ne1000DriverCounters:
-        parsed = self._parser.counters
-        counts = dict(self._counts)
-        for name in ("bad_checksum", "bad_frame", "truncated", "discarded_bytes"):
-            counts[name] = getattr(parsed, name)
-        return Ne1000DriverCounters(**counts)
+        return self._counters(Ne1000DriverCounters, **self._counts)
 
     @property
     def comm_fault(self) -> bool:
@@ -307,7 +293,7 @@ class Ne1000Driver:
         return self._comm_fault
 
     @property
-    def last_status(self) -> PumpStatus | None:
+    def last_status(self) -> Ne1000Status | None:
         """The status character of the last valid reply (ALARM for an alarm)."""
         return self._last_status
 
@@ -350,7 +336,7 @@ class Ne1000Driver:
             raise Ne1000DriverError(f"VER: model {version.model} is not an NE-1000 ({version})")
         return version
 
-    def status(self) -> PumpStatus:
+    def status(self) -> Ne1000Status:
         """Query the status character."""
         return self._command(ne1000.Status(self._address)).status
 
@@ -395,11 +381,11 @@ class Ne1000Driver:
         """CLD INF."""
         self._command(ne1000.ClearDispensed(self._address, PumpDirection.INFUSE))
 
-    def run(self) -> PumpStatus:
+    def run(self) -> Ne1000Status:
         """RUN; returns the status character after it."""
         return self._command(ne1000.Run(self._address)).status
 
-    def stop(self) -> PumpStatus:
+    def stop(self) -> Ne1000Status:
         """STP; returns the status character after it."""
         return self._command(ne1000.Stop(self._address)).status
 
@@ -468,13 +454,7 @@ class Ne1000Driver:
         """Stop the keep-alive thread and close the port (idempotent). The pump is left in safe
         mode: without keep-alives it stops and alarms after its timeout."""
         self.stop_keepalive_thread()
-        self._port.close()
-
-    def __enter__(self) -> Ne1000Driver:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+        super().close()
 
     # ---------------------------------------------------------------- exchange
 
@@ -557,8 +537,7 @@ class Ne1000Driver:
     def _io(self, operation: Callable[[], _T], text: str) -> _T:
         try:
             return operation()
-        except (serial.SerialException, OSError, TypeError, AttributeError) as error:
-            # pyserial raises TypeError/AttributeError from a port closed under it
+        except PORT_ERRORS as error:
             self._fault(f"command {text!r}: port failed ({error})", error)
 
     def _fault(self, message: str, cause: BaseException | None = None) -> NoReturn:

@@ -62,6 +62,7 @@ import numpy as np
 import numpy.typing as npt
 
 from patient_emulator.models.pd import NOMINAL_PD
+from protocols.errors import TivaHilError
 
 try:
     import fcntl
@@ -104,7 +105,7 @@ _IPOPT_MAX_ITER = 3000
 _N_PARAMETERS = 2 * (N_STATES_PER_DRUG * N_STATES_PER_DRUG + N_STATES_PER_DRUG) + 3 + 8 + 1
 
 
-class NmpcInputError(ValueError):
+class NmpcInputError(TivaHilError, ValueError):
     """An input of :meth:`NmpcSolver.solve` is malformed or not finite (names field and value)."""
 
 

@@ -220,6 +220,24 @@ class ControllerStep:
     solve_time_s: float | None = None
     fallback: str | None = None
 
+    #: the record described once: the CSV row is every field in order, the session recording
+    #: logs these (field, unit, entity path, how; uL/h as mL/h, s as ms on the ticks it ran)
+    ENTITIES = (
+        ("bis", "", "bis/measured", "scalar"),
+        ("propofol_mg_s", "mg/s", "rates/propofol/commanded_mg_s", "scalar"),
+        ("remifentanil_ug_s", "ug/s", "rates/remifentanil/commanded_ug_s", "scalar"),
+        ("propofol_rate_ul_h", "uL/h", "pumps/propofol/commanded_ml_h", "scalar"),
+        ("remifentanil_rate_ul_h", "uL/h", "pumps/remifentanil/commanded_ml_h", "scalar"),
+        ("model_index", "", "mmpc/model_index", "scalar"),
+        ("theta_c50p_ug_ml", "ug/mL", "theta/c50p_ug_ml/estimate", "scalar"),
+        ("theta_c50r_ng_ml", "ng/mL", "theta/c50r_ng_ml/estimate", "scalar"),
+        ("theta_gamma", "", "theta/gamma/estimate", "scalar"),
+        ("bis_filtered", "", "bis/filtered", "scalar"),
+        ("y_ref", "", "bis/reference", "scalar"),
+        ("solver_status", "", "controller/solver_status", "state"),
+        ("solve_time_s", "s", "controller/step_time_ms", "scalar"),
+    )
+
 
 #: the CSV columns of :class:`ControllerStep`, in order
 STEP_COLUMNS: Final = tuple(f.name for f in dataclasses.fields(ControllerStep))

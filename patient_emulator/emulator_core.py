@@ -35,9 +35,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from patient_emulator.device_faults import DeviceFault
 from patient_emulator.disturbances import PROFILES, compute_disturbance
 from patient_emulator.models.spec import PatientSpec
-from patient_emulator.monitor import BisMonitor, BisSample, MonitorConfig
+from patient_emulator.monitor import Artifact, BisMonitor, BisSample, LeadOff, MonitorConfig
 from patient_emulator.noise import BisNoise, NoiseConfig
 from patient_emulator.patient import Patient
 from patient_emulator.pump import (
@@ -49,6 +50,7 @@ from patient_emulator.pump import (
     SyringePump,
 )
 from protocols.descriptions import DrugCode
+from protocols.errors import TivaHilError
 from protocols.frames import (
     NO_VALUE,
     BisProc1,
@@ -80,7 +82,7 @@ TICK_S = 1.0
 PUMPS = (NODE_PROPOFOL_PUMP, NODE_REMIFENTANIL_PUMP)
 
 
-class EmulatorError(ValueError):
+class EmulatorError(TivaHilError, ValueError):
     """A call the core refuses (names the field, the limit and the value)."""
 
 
@@ -105,6 +107,8 @@ class EmulatorSettings:
     monitor: MonitorConfig = field(default_factory=MonitorConfig)
     noise: NoiseConfig = field(default_factory=NoiseConfig)
     disturbance: str = "null"
+    #: device faults to inject (:mod:`patient_emulator.device_faults`)
+    faults: tuple[DeviceFault, ...] = ()
 
     def __post_init__(self) -> None:
         if self.disturbance not in PROFILES:
@@ -190,6 +194,29 @@ class EmulatorRecord:
     propofol_infused_ul: float
     remifentanil_infused_ul: float
 
+    #: the record described once: the CSV row is every field in order, the session recording
+    #: logs these (field, unit, entity path, how: "scalar", "state" or "alarms"; uL as mL)
+    ENTITIES = (
+        ("bis_true", "", "bis/true", "scalar"),
+        ("bis_measured", "", "monitor/bis", "scalar"),
+        ("sqi_pct", "%", "monitor/sqi_pct", "scalar"),
+        ("bis_valid", "", "monitor/bis_valid", "scalar"),
+        ("ce_propofol_ug_ml", "ug/mL", "patient/propofol/ce_ug_ml", "scalar"),
+        ("cp_propofol_ug_ml", "ug/mL", "patient/propofol/cp_ug_ml", "scalar"),
+        ("ce_remifentanil_ng_ml", "ng/mL", "patient/remifentanil/ce_ng_ml", "scalar"),
+        ("cp_remifentanil_ng_ml", "ng/mL", "patient/remifentanil/cp_ng_ml", "scalar"),
+        ("delivered_propofol_mg_s", "mg/s", "rates/propofol/delivered_mg_s", "scalar"),
+        ("delivered_remifentanil_ug_s", "ug/s", "rates/remifentanil/delivered_ug_s", "scalar"),
+        ("delivered_propofol_ml_h", "mL/h", "pumps/propofol/delivered_ml_h", "scalar"),
+        ("delivered_remifentanil_ml_h", "mL/h", "pumps/remifentanil/delivered_ml_h", "scalar"),
+        ("propofol_state", "", "pumps/propofol/state", "state"),
+        ("remifentanil_state", "", "pumps/remifentanil/state", "state"),
+        ("propofol_alarms", "", "pumps/propofol/alarms", "alarms"),
+        ("remifentanil_alarms", "", "pumps/remifentanil/alarms", "alarms"),
+        ("propofol_infused_ul", "uL", "pumps/propofol/volume_infused_ml", "scalar"),
+        ("remifentanil_infused_ul", "uL", "pumps/remifentanil/volume_infused_ml", "scalar"),
+    )
+
 
 def _monitor_frames(sample: BisSample) -> tuple[BisProc1, BisProc2, BisProc3]:
     p1 = BisProc1.from_physical(sample.bis, sample.sqi_pct, sample.suppression_ratio_pct)
@@ -232,6 +259,13 @@ class EmulatorCore:
             NODE_REMIFENTANIL_PUMP: SyringePump(s.remifentanil_pump, 0.0),
         }
         self.monitor = BisMonitor(s.monitor, 0.0)
+        for fault in s.faults:
+            if fault.kind == "sqi":
+                self.monitor.inject(Artifact(fault.start_s, fault.end_s, sqi_pct=5.0))
+            elif fault.kind == "artefact":
+                self.monitor.inject(Artifact(fault.start_s, fault.end_s, 40.0, 25.0))
+            elif fault.kind == "lead-off":
+                self.monitor.inject(LeadOff(fault.start_s, fault.end_s))
         self._noise = BisNoise(s.noise, noise_rng, TICK_S) if noise_rng is not None else None
         self._monitor_nmt = NmtState.BOOTUP
         self._t_s: float | None = None
@@ -298,6 +332,7 @@ class EmulatorCore:
                 self._disturbance_bis,
             )
             self._noise_bis = 0.0 if self._noise is None else self._noise.next()
+        self._device_faults(t)
         self._sample = self.monitor.sample(t, bis + self._noise_bis)
         p1, p2, p3 = _monitor_frames(self._sample)
         return TickReadings(
@@ -307,6 +342,20 @@ class EmulatorCore:
             bis_proc1=p1,
             bis_proc2=p2,
             bis_proc3=p3,
+        )
+
+    def _device_faults(self, t: float) -> None:
+        """The pump faults that start or end at tick ``t`` (the monitor's are its own)."""
+        for fault in self.settings.faults:
+            pump = self.pumps[fault.node_id]
+            if fault.kind == "occlusion" and t in (fault.start_s, fault.end_s):
+                pump.set_occlusion(t, t == fault.start_s)
+            elif fault.kind == "empty" and t == fault.start_s:
+                pump.drain(t, 0.0)
+
+    def _monitor_silent(self, t: float) -> bool:
+        return any(
+            f.kind == "monitor-silent" and f.start_s <= t < f.end_s for f in self.settings.faults
         )
 
     def tick_frames(self, readings: TickReadings) -> tuple[Frame, ...]:
@@ -322,7 +371,7 @@ class EmulatorCore:
             frames.extend(pump.emcy)
             if self.nmt_state(node) is not NmtState.STOPPED:
                 frames.extend((pump.status, pump.volume))
-        if self._monitor_nmt is not NmtState.STOPPED:
+        if self._monitor_nmt is not NmtState.STOPPED and not self._monitor_silent(readings.t_s):
             frames.extend((readings.bis_proc1, readings.bis_proc2, readings.bis_proc3))
         frames.extend(Heartbeat(node, self.nmt_state(node)) for node in (*PUMPS, NODE_BIS_MONITOR))
         return tuple(frames)
@@ -387,6 +436,14 @@ class EmulatorCore:
         for pump in self.pumps.values():
             if pump.config.heartbeat_producer_id == producer_id:
                 pump.heartbeat_received(t)
+
+    def heartbeat_silent(self, producer_id: int, t_s: float | None = None) -> None:
+        """Node ``producer_id``'s heartbeat is overdue on the wall clock (the simulation clock
+        waits for it in lockstep): the pumps that consume it lose it now."""
+        t = self._now(t_s)
+        for pump in self.pumps.values():
+            if pump.config.heartbeat_producer_id == producer_id:
+                pump.heartbeat_silent(t)
 
     def reconfigure(self, node_id: int, config: PumpConfig, t_s: float | None = None) -> None:
         """New object dictionary values for pump ``node_id`` (SDO writes; not in OPERATIONAL)."""

@@ -42,6 +42,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from protocols.errors import TivaHilError
 from protocols.frames import BisFlags
 
 #: BIS is invalid below this SQI, % (PROTOCOL.md 5).
@@ -52,7 +53,7 @@ SAMPLE_PERIOD_S = 1.0
 U16_VALUE_MAX = 0xFFFE
 
 
-class MonitorError(ValueError):
+class MonitorError(TivaHilError, ValueError):
     """Invalid monitor input (names the field, the limit and the value)."""
 
 

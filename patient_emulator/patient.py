@@ -54,7 +54,67 @@ def _check_rate(name: str, value: float) -> float:
     return value
 
 
-class Patient:
+class _Patients:
+    """What :class:`Patient` and :class:`PatientBatch` share: the step count, both drugs' states
+    (from zero) and discrete matrices. Shapes below are one patient's; a batch's have the
+    patient on axis 0."""
+
+    _ad_p: FloatArray
+    _bd_p: FloatArray
+    _ad_r: FloatArray
+    _bd_r: FloatArray
+
+    def __init__(self, ts_s: float, shape: tuple[int, ...]) -> None:
+        self.ts_s = float(ts_s)
+        self._x_p = np.zeros(shape)
+        self._x_r = np.zeros(shape)
+        self._n_steps = 0
+
+    # --- state -----------------------------------------------------------------------------
+
+    @property
+    def t_s(self) -> float:
+        """Simulation time in s: (number of steps) x ts_s."""
+        return self._n_steps * self.ts_s
+
+    @property
+    def n_steps(self) -> int:
+        return self._n_steps
+
+    @property
+    def x_propofol_ug_ml(self) -> FloatArray:
+        """Propofol state [C1, C2, C3, Ce] in ug/mL (read-only)."""
+        return _read_only(self._x_p)
+
+    @property
+    def x_remifentanil_ng_ml(self) -> FloatArray:
+        """Remifentanil state [C1, C2, C3, Ce] in ng/mL (read-only)."""
+        return _read_only(self._x_r)
+
+    # --- the discrete model (reused by the controllers' nominal models) ----------------------
+
+    @property
+    def ad_propofol(self) -> FloatArray:
+        """Propofol Ad (4x4, dimensionless) at ts_s (read-only)."""
+        return self._ad_p
+
+    @property
+    def bd_propofol(self) -> FloatArray:
+        """Propofol Bd (4,) in s/L: ug/mL per (mg/s) held over ts_s (read-only)."""
+        return self._bd_p
+
+    @property
+    def ad_remifentanil(self) -> FloatArray:
+        """Remifentanil Ad (4x4) at ts_s (read-only)."""
+        return self._ad_r
+
+    @property
+    def bd_remifentanil(self) -> FloatArray:
+        """Remifentanil Bd (4,) in s/L: ng/mL per (ug/s) held over ts_s (read-only)."""
+        return self._bd_r
+
+
+class Patient(_Patients):
     """One virtual patient, stepped every ``ts_s`` seconds.
 
     Parameters
@@ -67,14 +127,11 @@ class Patient:
 
     def __init__(self, spec: PatientSpec, ts_s: float = 1.0) -> None:
         self.spec = spec
-        self.ts_s = float(ts_s)
+        super().__init__(ts_s, (N_PK_STATES,))
         ad_p, bd_p = discrete_matrices(spec.pk_propofol, self.ts_s, spec.coupling)
         ad_r, bd_r = discrete_matrices(spec.pk_remifentanil, self.ts_s, spec.coupling)
         self._ad_p, self._bd_p = _read_only(ad_p), _read_only(bd_p)
         self._ad_r, self._bd_r = _read_only(ad_r), _read_only(bd_r)
-        self._x_p = np.zeros(N_PK_STATES)
-        self._x_r = np.zeros(N_PK_STATES)
-        self._n_steps = 0
         self._bis = self._surface(0.0, 0.0)
 
     def _surface(self, ce_p: float, ce_r: float) -> float:
@@ -114,31 +171,10 @@ class Patient:
         self._bis = self._surface(self._x_p[I_CE], self._x_r[I_CE]) + d
         return self._bis
 
-    # --- state -----------------------------------------------------------------------------
-
-    @property
-    def t_s(self) -> float:
-        """Simulation time in s: (number of steps) x ts_s."""
-        return self._n_steps * self.ts_s
-
-    @property
-    def n_steps(self) -> int:
-        return self._n_steps
-
     @property
     def bis(self) -> float:
         """BIS after the last step (E0 before the first), disturbance included."""
         return self._bis
-
-    @property
-    def x_propofol_ug_ml(self) -> FloatArray:
-        """Propofol state [C1, C2, C3, Ce] in ug/mL (read-only)."""
-        return _read_only(self._x_p)
-
-    @property
-    def x_remifentanil_ng_ml(self) -> FloatArray:
-        """Remifentanil state [C1, C2, C3, Ce] in ng/mL (read-only)."""
-        return _read_only(self._x_r)
 
     @property
     def cp_propofol_ug_ml(self) -> float:
@@ -156,30 +192,8 @@ class Patient:
     def ce_remifentanil_ng_ml(self) -> float:
         return float(self._x_r[I_CE])
 
-    # --- the discrete model (reused by the controllers' nominal models) ----------------------
 
-    @property
-    def ad_propofol(self) -> FloatArray:
-        """Propofol Ad (4x4, dimensionless) at ts_s (read-only)."""
-        return self._ad_p
-
-    @property
-    def bd_propofol(self) -> FloatArray:
-        """Propofol Bd (4,) in s/L: ug/mL per (mg/s) held over ts_s (read-only)."""
-        return self._bd_p
-
-    @property
-    def ad_remifentanil(self) -> FloatArray:
-        """Remifentanil Ad (4x4) at ts_s (read-only)."""
-        return self._ad_r
-
-    @property
-    def bd_remifentanil(self) -> FloatArray:
-        """Remifentanil Bd (4,) in s/L: ng/mL per (ug/s) held over ts_s (read-only)."""
-        return self._bd_r
-
-
-class PatientBatch:
+class PatientBatch(_Patients):
     """n virtual patients stepped together (vectorised); patient i behaves as
     ``Patient(specs[i], ts_s)``.
 
@@ -190,8 +204,7 @@ class PatientBatch:
         if len(specs) == 0:
             raise ValueError("specs: at least one patient is needed, got 0")
         self.specs = tuple(specs)
-        self.ts_s = float(ts_s)
-        n = len(self.specs)
+        super().__init__(ts_s, (len(self.specs), N_PK_STATES))
         self._ad_p, self._bd_p = self._discretise([s.pk_propofol for s in self.specs])
         self._ad_r, self._bd_r = self._discretise([s.pk_remifentanil for s in self.specs])
         pds = [s.pd for s in self.specs]
@@ -199,9 +212,6 @@ class PatientBatch:
             np.array([getattr(p, name) for p in pds], dtype=float)
             for name in ("c50p_ug_ml", "c50r_ng_ml", "gamma", "beta", "e0", "emax")
         )
-        self._x_p = np.zeros((n, N_PK_STATES))
-        self._x_r = np.zeros((n, N_PK_STATES))
-        self._n_steps = 0
         self._bis = bis_from_ce(self._x_p[:, I_CE], self._x_r[:, I_CE], *self._pd)
 
     def _discretise(self, params: Sequence[PKParameters]) -> tuple[FloatArray, FloatArray]:
@@ -262,26 +272,8 @@ class PatientBatch:
         return _read_only(self._bis)
 
     @property
-    def t_s(self) -> float:
-        return self._n_steps * self.ts_s
-
-    @property
-    def n_steps(self) -> int:
-        return self._n_steps
-
-    @property
     def bis(self) -> FloatArray:
         return _read_only(self._bis)
-
-    @property
-    def x_propofol_ug_ml(self) -> FloatArray:
-        """(n, 4) propofol states [C1, C2, C3, Ce] in ug/mL (read-only)."""
-        return _read_only(self._x_p)
-
-    @property
-    def x_remifentanil_ng_ml(self) -> FloatArray:
-        """(n, 4) remifentanil states [C1, C2, C3, Ce] in ng/mL (read-only)."""
-        return _read_only(self._x_r)
 
     @property
     def cp_propofol_ug_ml(self) -> FloatArray:
@@ -298,19 +290,3 @@ class PatientBatch:
     @property
     def ce_remifentanil_ng_ml(self) -> FloatArray:
         return _read_only(self._x_r[:, I_CE])
-
-    @property
-    def ad_propofol(self) -> FloatArray:
-        return self._ad_p
-
-    @property
-    def bd_propofol(self) -> FloatArray:
-        return self._bd_p
-
-    @property
-    def ad_remifentanil(self) -> FloatArray:
-        return self._ad_r
-
-    @property
-    def bd_remifentanil(self) -> FloatArray:
-        return self._bd_r

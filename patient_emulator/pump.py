@@ -100,9 +100,22 @@ import math
 from dataclasses import dataclass, field, fields
 
 from patient_emulator.models.pk import Drug
-from protocols.descriptions import DrugCode
+from protocols.descriptions import (
+    OD_CMD_TIMEOUT,
+    OD_CONCENTRATION_UG_ML,
+    OD_CONSUMER_HEARTBEAT,
+    OD_DRUG_CODE,
+    OD_FALLBACK,
+    OD_HOLD_MAX,
+    OD_MAX_RATE,
+    OD_SYRINGE_VOLUME,
+    DrugCode,
+    OdObject,
+)
+from protocols.errors import TivaHilError
 from protocols.frames import (
     EmcyCode,
+    ErrorRegister,
     NmtCommand,
     NmtState,
     PumpAlarm,
@@ -120,11 +133,11 @@ U24_MAX = 0xFFFFFF
 TIME_TOLERANCE_S = 1e-9
 
 
-class PumpError(ValueError):
+class PumpError(TivaHilError, ValueError):
     """Invalid pump input or configuration (names the field, the limit and the value)."""
 
 
-class PumpStateError(RuntimeError):
+class PumpStateError(TivaHilError, RuntimeError):
     """An operator action that the pump's current state does not allow."""
 
 
@@ -166,41 +179,19 @@ class CommandResult(enum.Enum):
     IGNORED = "ignored (not operational)"
 
 
-class ErrorRegister(enum.IntFlag):
-    """CiA 301 object 0x1001 (the bits this pump uses)."""
-
-    NONE = 0
-    GENERIC = 0x01
-    COMMUNICATION = 0x10
-    MANUFACTURER = 0x80
-
-
-class PumpEmcyCode(enum.IntEnum):
-    """The pump's EMCY error codes: those of :class:`protocols.frames.EmcyCode` that a pump
-    sends, and the pump's manufacturer-specific ones (0xFF02..0xFF05, chosen here)."""
-
-    ERROR_RESET = int(EmcyCode.NO_ERROR)
-    COMM_FAULT = int(EmcyCode.HEARTBEAT)
-    COMMAND_REJECTED = int(EmcyCode.COMMAND_REJECTED)
-    NEAR_EMPTY = 0xFF02
-    EMPTY = 0xFF03
-    OCCLUSION = 0xFF04
-    HOLD_EXPIRED = 0xFF05
-
-
-#: Every EMCY code of the pump, with its meaning and the alarm bits it goes with.
-EMCY_CODES: dict[PumpEmcyCode, tuple[str, PumpAlarm]] = {
-    PumpEmcyCode.ERROR_RESET: ("error reset: no error left (CiA 301)", NO_ALARM),
-    PumpEmcyCode.COMM_FAULT: (
+#: Every EMCY code the pump sends, with its meaning and the alarm bits it goes with.
+EMCY_CODES: dict[EmcyCode, tuple[str, PumpAlarm]] = {
+    EmcyCode.NO_ERROR: ("error reset: no error left (CiA 301)", NO_ALARM),
+    EmcyCode.HEARTBEAT: (
         "communication fault: command timeout, controller heartbeat lost (CiA 301 0x8130) or "
         "3 consecutive dropped PUMP_CMD frames",
         COMM_FAULT,
     ),
-    PumpEmcyCode.COMMAND_REJECTED: ("command rejected", PumpAlarm.COMMAND_REJECTED),
-    PumpEmcyCode.NEAR_EMPTY: ("syringe near empty (10 % remaining)", PumpAlarm.SYRINGE_NEAR_EMPTY),
-    PumpEmcyCode.EMPTY: ("syringe empty, infusion stopped", PumpAlarm.SYRINGE_EMPTY),
-    PumpEmcyCode.OCCLUSION: ("occlusion, infusion stopped", PumpAlarm.OCCLUSION),
-    PumpEmcyCode.HOLD_EXPIRED: (
+    EmcyCode.COMMAND_REJECTED: ("command rejected", PumpAlarm.COMMAND_REJECTED),
+    EmcyCode.NEAR_EMPTY: ("syringe near empty (10 % remaining)", PumpAlarm.SYRINGE_NEAR_EMPTY),
+    EmcyCode.EMPTY: ("syringe empty, infusion stopped", PumpAlarm.SYRINGE_EMPTY),
+    EmcyCode.OCCLUSION: ("occlusion, infusion stopped", PumpAlarm.OCCLUSION),
+    EmcyCode.HOLD_EXPIRED: (
         "hold_max expired in a communication fault, infusion stopped",
         COMM_FAULT,
     ),
@@ -212,8 +203,8 @@ EMCY_CODES: dict[PumpEmcyCode, tuple[str, PumpAlarm]] = {
 # --------------------------------------------------------------------------------------------
 
 
-def _od(index: int, subindex: int, lo: int, hi: int, unit: str) -> dict[str, object]:
-    return {"od": (index, subindex), "range": (lo, hi), "unit": unit}
+def _od(od: OdObject, lo: int, hi: int, unit: str) -> dict[str, object]:
+    return {"od": od, "range": (lo, hi), "unit": unit}
 
 
 @dataclass(frozen=True)
@@ -222,15 +213,23 @@ class PumpConfig:
     range and the unit. Defaults are those of PROTOCOL.md 4.4 (see :data:`PROPOFOL_PUMP` and
     :data:`REMIFENTANIL_PUMP`)."""
 
-    drug_code: DrugCode = field(metadata=_od(0x2000, 0, 1, 2, ""))
-    concentration_ug_ml: int = field(metadata=_od(0x2001, 0, 1, 0xFFFFFFFF, "ug/mL"))
-    syringe_volume_x10_ml: int = field(default=500, metadata=_od(0x2002, 0, 1, 0xFFFF, "0.1 mL"))
-    max_rate_ul_h: int = field(default=1_200_000, metadata=_od(0x2003, 0, 1, U24_MAX, "uL/h"))
-    cmd_timeout_ms: int = field(default=3000, metadata=_od(0x2004, 0, 1, 0xFFFF, "ms"))
-    fallback: FallbackPolicy = field(default=FallbackPolicy.STOP, metadata=_od(0x2005, 0, 0, 1, ""))
-    hold_max_s: int = field(default=60, metadata=_od(0x2006, 0, 0, 0xFFFF, "s"))
-    consumer_heartbeat_ms: int = field(default=3000, metadata=_od(0x1016, 1, 0, 0xFFFF, "ms"))
-    heartbeat_producer_id: int = field(default=0x01, metadata=_od(0x1016, 1, 1, 127, ""))
+    drug_code: DrugCode = field(metadata=_od(OD_DRUG_CODE, 1, 2, ""))
+    concentration_ug_ml: int = field(metadata=_od(OD_CONCENTRATION_UG_ML, 1, 0xFFFFFFFF, "ug/mL"))
+    syringe_volume_x10_ml: int = field(
+        default=500, metadata=_od(OD_SYRINGE_VOLUME, 1, 0xFFFF, "0.1 mL")
+    )
+    max_rate_ul_h: int = field(default=1_200_000, metadata=_od(OD_MAX_RATE, 1, U24_MAX, "uL/h"))
+    cmd_timeout_ms: int = field(default=3000, metadata=_od(OD_CMD_TIMEOUT, 1, 0xFFFF, "ms"))
+    fallback: FallbackPolicy = field(
+        default=FallbackPolicy.STOP, metadata=_od(OD_FALLBACK, 0, 1, "")
+    )
+    hold_max_s: int = field(default=60, metadata=_od(OD_HOLD_MAX, 0, 0xFFFF, "s"))
+    consumer_heartbeat_ms: int = field(
+        default=3000, metadata=_od(OD_CONSUMER_HEARTBEAT, 0, 0xFFFF, "ms")
+    )
+    heartbeat_producer_id: int = field(
+        default=0x01, metadata=_od(OD_CONSUMER_HEARTBEAT, 1, 127, "")
+    )
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -277,6 +276,7 @@ REMIFENTANIL_PUMP = PumpConfig(drug_code=DrugCode.REMIFENTANIL, concentration_ug
 # --------------------------------------------------------------------------------------------
 
 
+# not the frames PumpStatus/PumpVolume: node id and E2E counter are the adapter's, not the model's
 @dataclass(frozen=True)
 class PumpStatus:
     """The content of PUMP_STATUS (without E2E)."""
@@ -300,7 +300,7 @@ class EmcyEvent:
     """One CiA 301 emergency message: code, error register (0x1001) and a short text."""
 
     t_s: float
-    code: PumpEmcyCode
+    code: EmcyCode
     error_register: ErrorRegister
     text: str
 
@@ -544,6 +544,15 @@ class SyringePump:
         if self._config.consumer_heartbeat_ms > 0:
             self._hb_deadline_s = self._t_s + self._config.consumer_heartbeat_ms / 1000.0
 
+    def heartbeat_silent(self, t_s: float) -> None:
+        """The controller's heartbeat is overdue now although the simulation clock has not
+        reached its deadline: in lockstep the clock waits for the controller, so a dead
+        controller stops the clock; the emulator measures the silence on the wall clock and
+        tells the pump, which loses the heartbeat at ``t_s`` (as at its deadline)."""
+        self._run_to(t_s)
+        if self._hb_deadline_s is not None and self._nmt is NmtState.OPERATIONAL:
+            self._handle_event("heartbeat")
+
     # ---------------------------------------------------------------- PUMP_CMD
 
     def report_dropped_frame(self, t_s: float) -> None:
@@ -609,7 +618,16 @@ class SyringePump:
         if present and not self._alarms & PumpAlarm.OCCLUSION:
             self._raise_alarm(PumpAlarm.OCCLUSION)
             self._enter_alarm()
-            self._emit(PumpEmcyCode.OCCLUSION, "occlusion, infusion stopped")
+            self._emit(EmcyCode.OCCLUSION, "occlusion, infusion stopped")
+
+    def drain(self, t_s: float, remaining_ul: float) -> None:
+        """Fault injection: from ``t_s`` the syringe holds at most ``remaining_ul`` (a syringe
+        that was not full, a leak): the near-empty and empty alarms follow as they would."""
+        self._run_to(t_s)
+        if not (math.isfinite(remaining_ul) and remaining_ul >= 0.0):
+            raise PumpError(f"remaining_ul: must be finite and >= 0 uL, got {remaining_ul!r}")
+        self._remaining_ul = min(self._remaining_ul, float(remaining_ul))
+        self._check_level()
 
     def load_syringe(self, t_s: float, volume_ul: float | None = None) -> None:
         """Operator action: load a syringe holding ``volume_ul`` (default full). Only while the
@@ -712,7 +730,7 @@ class SyringePump:
     def _reject(self, text: str) -> CommandResult:
         self._rejected_pending = True
         self._emit(
-            PumpEmcyCode.COMMAND_REJECTED, text, ErrorRegister.GENERIC | ErrorRegister.MANUFACTURER
+            EmcyCode.COMMAND_REJECTED, text, ErrorRegister.GENERIC | ErrorRegister.MANUFACTURER
         )
         return CommandResult.REJECTED
 
@@ -734,7 +752,7 @@ class SyringePump:
         already = bool(self._alarms & COMM_FAULT)
         if not self._alarms & bit:
             self._raise_alarm(bit)
-            self._emit(PumpEmcyCode.COMM_FAULT, text)
+            self._emit(EmcyCode.HEARTBEAT, text)
         if already:
             return
         holding = self._state is PumpState.INFUSING or (
@@ -752,17 +770,13 @@ class SyringePump:
             self._alarms & PumpAlarm.SYRINGE_NEAR_EMPTY
         ):
             self._raise_alarm(PumpAlarm.SYRINGE_NEAR_EMPTY)
-            self._emit(
-                PumpEmcyCode.NEAR_EMPTY, f"syringe near empty: {self._remaining_ul:.0f} uL left"
-            )
+            self._emit(EmcyCode.NEAR_EMPTY, f"syringe near empty: {self._remaining_ul:.0f} uL left")
         if self._remaining_ul <= 0.0 and not self._alarms & PumpAlarm.SYRINGE_EMPTY:
             self._raise_alarm(PumpAlarm.SYRINGE_EMPTY)
             self._enter_alarm()
-            self._emit(PumpEmcyCode.EMPTY, "syringe empty, infusion stopped")
+            self._emit(EmcyCode.EMPTY, "syringe empty, infusion stopped")
 
-    def _emit(
-        self, code: PumpEmcyCode, text: str, extra: ErrorRegister = ErrorRegister.NONE
-    ) -> None:
+    def _emit(self, code: EmcyCode, text: str, extra: ErrorRegister = ErrorRegister.NONE) -> None:
         self._update_error_register(report_reset=False)
         self._emcy.append(EmcyEvent(self._t_s, code, self._error_register | extra, text))
 
@@ -780,9 +794,7 @@ class SyringePump:
         self._error_register = register
         if report_reset and was and not register:
             self._emcy.append(
-                EmcyEvent(
-                    self._t_s, PumpEmcyCode.ERROR_RESET, register, "error reset: no error left"
-                )
+                EmcyEvent(self._t_s, EmcyCode.NO_ERROR, register, "error reset: no error left")
             )
 
     # ---------------------------------------------------------------- internals: NMT
@@ -898,7 +910,7 @@ class SyringePump:
         elif kind == "hold":
             self._fallback_stop()
             self._emit(
-                PumpEmcyCode.HOLD_EXPIRED,
+                EmcyCode.HOLD_EXPIRED,
                 f"hold_max {self._config.hold_max_s} s expired, infusion stopped",
             )
         elif kind == "cmd_timeout":

@@ -70,6 +70,7 @@ from dataclasses import dataclass
 from enum import IntEnum
 from typing import ClassVar
 
+from protocols.errors import ProtocolError
 from protocols.serial_framing import BadChecksumError, BadFrameError, FrameScanner
 
 __all__ = [
@@ -118,7 +119,7 @@ IMPEDANCE_LEAD_OFF = 0x4
 IMPEDANCE_UNIT_OHM = 100
 
 
-class VistaError(ValueError):
+class VistaError(ProtocolError):
     """A packet, message or payload that is not valid in this dialect."""
 
 

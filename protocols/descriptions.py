@@ -12,14 +12,9 @@ from __future__ import annotations
 import enum
 import importlib.resources
 from pathlib import Path
-from typing import TYPE_CHECKING, Final
+from typing import TYPE_CHECKING, Final, NamedTuple
 
-from protocols.ids import (
-    NODE_BIS_MONITOR,
-    NODE_PROPOFOL_PUMP,
-    NODE_REMIFENTANIL_PUMP,
-    PUMP_NODE_IDS,
-)
+from protocols.ids import NODE_BIS_MONITOR, NODE_PROPOFOL_PUMP, NODE_REMIFENTANIL_PUMP, _pump
 
 if TYPE_CHECKING:
     import canopen
@@ -31,6 +26,7 @@ __all__ = [
     "PUMP_DRUGS",
     "SYRINGE_PUMP_EDS",
     "DrugCode",
+    "OdObject",
     "bis_monitor_object_dictionary",
     "load_dbc",
     "pump_object_dictionary",
@@ -44,9 +40,25 @@ SYRINGE_PUMP_EDS: Final = _ROOT / "eds" / "syringe_pump.eds"
 #: the EDS of the BIS monitor
 BIS_MONITOR_EDS: Final = _ROOT / "eds" / "bis_monitor.eds"
 
-#: object 0x2000 (drug code) and 0x2001 (concentration in ug/mL) of the pump OD
-OD_DRUG_CODE: Final = 0x2000
-OD_CONCENTRATION_UG_ML: Final = 0x2001
+
+class OdObject(NamedTuple):
+    """An object of an object dictionary: index and subindex (0 for a VAR)."""
+
+    index: int  # type: ignore[assignment]  # shadows tuple.index (the CiA 301 name)
+    subindex: int = 0
+
+
+# the objects of the pump OD that the code names; the EDS is their source (checked against it by
+# tests/unit/test_dbc_eds.py)
+OD_ERROR_REGISTER: Final = OdObject(0x1001)
+OD_CONSUMER_HEARTBEAT: Final = OdObject(0x1016, 1)
+OD_DRUG_CODE: Final = OdObject(0x2000)
+OD_CONCENTRATION_UG_ML: Final = OdObject(0x2001)
+OD_SYRINGE_VOLUME: Final = OdObject(0x2002)
+OD_MAX_RATE: Final = OdObject(0x2003)
+OD_CMD_TIMEOUT: Final = OdObject(0x2004)
+OD_FALLBACK: Final = OdObject(0x2005)
+OD_HOLD_MAX: Final = OdObject(0x2006)
 
 
 class DrugCode(enum.IntEnum):
@@ -78,19 +90,15 @@ def pump_object_dictionary(node_id: int) -> canopen.ObjectDictionary:
     one default per object, and the two pumps differ only there. Usable by
     ``canopen.LocalNode`` (the device) and ``canopen.RemoteNode`` (the controller's view).
     """
-    if node_id not in PUMP_NODE_IDS:
-        raise ValueError(
-            f"node_id: 0x{node_id:02X} is not a pump, must be one of "
-            + ", ".join(f"0x{n:02X}" for n in PUMP_NODE_IDS)
-        )
+    _pump(node_id)
     import canopen
 
     od = canopen.import_od(str(SYRINGE_PUMP_EDS), node_id)
     drug, concentration_ug_ml = PUMP_DRUGS[node_id]
-    for index, value in ((OD_DRUG_CODE, int(drug)), (OD_CONCENTRATION_UG_ML, concentration_ug_ml)):
-        entry = od[index]
+    for obj, value in ((OD_DRUG_CODE, int(drug)), (OD_CONCENTRATION_UG_ML, concentration_ug_ml)):
+        entry = od[obj.index]
         if not isinstance(entry, canopen.objectdictionary.ODVariable):
-            raise TypeError(f"{SYRINGE_PUMP_EDS}: 0x{index:04X} must be a VAR, is {entry!r}")
+            raise TypeError(f"{SYRINGE_PUMP_EDS}: 0x{obj.index:04X} must be a VAR, is {entry!r}")
         entry.default = value
     return od
 

@@ -1,10 +1,10 @@
-"""Errors of the TIVA-CAN codec.
-
-Every error names what went wrong precisely enough to act on it without a debugger: an
-:class:`EncodeError` names the frame, the field, the limit and the value; a
+"""Errors: :class:`TivaHilError` is the root of every exception the project defines, each also
+keeping its builtin base, so callers that only know the builtin still catch it. The errors of the
+wire (this codec, the serial framing and dialects) derive from :class:`ProtocolError`, also a
+:class:`ValueError`. Every error names what went wrong precisely enough to act on it without a
+debugger: an :class:`EncodeError` names the frame, the field, the limit and the value; a
 :class:`DecodeError` names the COB-ID, the field and the value; an unknown COB-ID is an
-:class:`UnknownCobIdError`. All derive from :class:`ProtocolError`, which is also a
-:class:`ValueError`, so callers that only know the builtin still catch them.
+:class:`UnknownCobIdError`.
 """
 
 from __future__ import annotations
@@ -14,12 +14,17 @@ __all__ = [
     "E2ECrcError",
     "EncodeError",
     "ProtocolError",
+    "TivaHilError",
     "UnknownCobIdError",
 ]
 
 
-class ProtocolError(ValueError):
-    """Base class of every TIVA-CAN codec error."""
+class TivaHilError(Exception):
+    """Root of every exception the project defines."""
+
+
+class ProtocolError(TivaHilError, ValueError):
+    """Base class of every error of the wire: TIVA-CAN codec, E2E, serial framing and dialects."""
 
 
 class EncodeError(ProtocolError):

@@ -56,6 +56,7 @@ __all__ = [
     "ClockState",
     "Emcy",
     "EmcyCode",
+    "ErrorRegister",
     "Frame",
     "Heartbeat",
     "Nmt",
@@ -175,12 +176,26 @@ class NmtState(enum.IntEnum):
 
 
 class EmcyCode(enum.IntEnum):
-    """EMCY error codes used by TIVA-CAN (any u16 is valid on the wire)."""
+    """EMCY error codes used by TIVA-CAN (any u16 is valid on the wire); 0xFF02..0xFF05 are the
+    pump's manufacturer-specific codes (which alarm sends which: ``patient_emulator.pump``)."""
 
     NO_ERROR = 0x0000  #: error reset (CiA 301)
     HEARTBEAT = 0x8130  #: life guard or heartbeat error (CiA 301): pump comm-fault
     COMMAND_REJECTED = 0xFF01  #: pump refused a command (PROTOCOL.md 4.3)
+    NEAR_EMPTY = 0xFF02  #: pump: syringe near empty
+    EMPTY = 0xFF03  #: pump: syringe empty, infusion stopped
+    OCCLUSION = 0xFF04  #: pump: occlusion, infusion stopped
+    HOLD_EXPIRED = 0xFF05  #: pump: hold_max expired in a comm-fault, infusion stopped
     BIS_INVALID_OR_STALE = 0xFF10  #: controller holds its rates (PROTOCOL.md 5)
+
+
+class ErrorRegister(enum.IntFlag):
+    """EMCY byte 2, the producer's CiA 301 object 0x1001 (the bits TIVA-CAN uses)."""
+
+    NONE = 0
+    GENERIC = 0x01
+    COMMUNICATION = 0x10
+    MANUFACTURER = 0x80
 
 
 # ---------------------------------------------------------------------------------------------

@@ -77,6 +77,7 @@ from decimal import ROUND_HALF_EVEN, Decimal
 from enum import StrEnum
 from typing import ClassVar
 
+from protocols.errors import ProtocolError
 from protocols.serial_framing import BadChecksumError, BadFrameError, FrameScanner
 
 __all__ = [
@@ -104,8 +105,8 @@ __all__ = [
     "Ne1000Error",
     "Ne1000Parser",
     "Ne1000PumpParser",
+    "Ne1000Status",
     "PumpDirection",
-    "PumpStatus",
     "Rate",
     "RateData",
     "RateUnit",
@@ -149,7 +150,7 @@ NUMBER_MIN = Decimal("0.001")
 NUMBER_MAX = Decimal("9999")
 
 
-class Ne1000Error(ValueError):
+class Ne1000Error(ProtocolError):
     """A payload that is not valid NE-1000 text."""
 
 
@@ -161,7 +162,7 @@ class Ne1000CommandError(Ne1000Error):
         self.reply_error = reply_error
 
 
-class PumpStatus(StrEnum):
+class Ne1000Status(StrEnum):
     """Status character of a reply."""
 
     INFUSING = "I"
@@ -857,7 +858,7 @@ class Reply:
     ----------
     address : int
         Pump address 0..99 (sent as 2 digits).
-    status : PumpStatus
+    status : Ne1000Status
         Status character; ALARM exactly when ``alarm`` is set.
     data : str
         Command-specific data (e.g. :meth:`RateData.text`), empty for most set commands.
@@ -868,17 +869,17 @@ class Reply:
     """
 
     address: int
-    status: PumpStatus
+    status: Ne1000Status
     data: str = ""
     error: ErrorCode | None = None
     alarm: AlarmCode | None = None
 
     def __post_init__(self) -> None:
         _check_address(self.address)
-        _coerce_enum(self, "status", PumpStatus)
+        _coerce_enum(self, "status", Ne1000Status)
         _coerce_enum(self, "error", ErrorCode)
         _coerce_enum(self, "alarm", AlarmCode)
-        if (self.status is PumpStatus.ALARM) != (self.alarm is not None):
+        if (self.status is Ne1000Status.ALARM) != (self.alarm is not None):
             raise ValueError(
                 f"status: {self.status.name} with alarm {self.alarm}; ALARM needs an alarm code"
             )
@@ -926,8 +927,8 @@ def decode_reply(payload: bytes) -> Reply:
     match = _REPLY_RE.fullmatch(text)
     if match is None:
         raise Ne1000Error(f"reply: {text!r} is not <2-digit address><status><data>")
-    address, status, rest = int(match[1]), PumpStatus(match[2]), match[3]
-    if status is PumpStatus.ALARM:
+    address, status, rest = int(match[1]), Ne1000Status(match[2]), match[3]
+    if status is Ne1000Status.ALARM:
         if len(rest) != 2 or rest[0] != "?" or rest[1] not in AlarmCode.__members__.values():
             raise Ne1000Error(f"alarm reply: {text!r} is not A? and one of R S T E O")
         return Reply(address, status, alarm=AlarmCode(rest[1]))

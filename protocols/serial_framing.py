@@ -37,6 +37,8 @@ import abc
 from dataclasses import dataclass
 from typing import ClassVar, Generic, TypeVar
 
+from protocols.errors import ProtocolError
+
 __all__ = [
     "BadChecksumError",
     "BadFrameError",
@@ -47,11 +49,11 @@ __all__ = [
 FrameT = TypeVar("FrameT")
 
 
-class BadChecksumError(ValueError):
+class BadChecksumError(ProtocolError):
     """A complete candidate frame whose checksum does not match its contents."""
 
 
-class BadFrameError(ValueError):
+class BadFrameError(ProtocolError):
     """A candidate frame whose structure is invalid (length, terminator, field values)."""
 
 
@@ -214,34 +216,21 @@ class FrameScanner(abc.ABC, Generic[FrameT]):
                     raise BadFrameError(
                         f"frame length: {length} outside 1..{self.max_frame_bytes} bytes"
                     )
-            except BadFrameError:
-                self._bad_frame += 1
-                self._discard(1)
-                pos += 1
-                continue
-            if length is None or len(candidate) < length:
+                if length is not None and len(candidate) >= length:
+                    frames.append(self._decode_frame(candidate[:length]))
+                    self._frames_ok += 1
+                    self._in_garbage_run = False
+                    pos += length
+                    continue
                 if not final:
                     break
                 self._truncated += 1
-                self._discard(1)
-                pos += 1
-                continue
-            try:
-                frame = self._decode_frame(candidate[:length])
             except BadChecksumError:
                 self._bad_checksum += 1
-                self._discard(1)
-                pos += 1
-                continue
             except BadFrameError:
                 self._bad_frame += 1
-                self._discard(1)
-                pos += 1
-                continue
-            frames.append(frame)
-            self._frames_ok += 1
-            self._in_garbage_run = False
-            pos += length
+            self._discard(1)
+            pos += 1
         del buf[:pos]
         return frames
 

@@ -67,7 +67,7 @@ from __future__ import annotations
 import enum
 from typing import Final
 
-from protocols.frames import Frame, Heartbeat, SimClock
+from protocols.frames import ClockMode, Frame, Heartbeat, SimClock
 from protocols.ids import NODE_BIS_MONITOR
 
 __all__ = [
@@ -192,7 +192,10 @@ class TickCompletion:
         if isinstance(frame, SimClock):
             self.clock = frame
         elif self.clock is not None and is_tick_end(frame):
-            self._end_seen = True
+            # in lockstep the monitor's heartbeat cannot pass the clock: one for a tick already
+            # done is a repeat (heartbeats carry no E2E counter) and must not complete the next
+            done = self.clock.t_ms == self._done_t_ms
+            self._end_seen = not (done and self.clock.mode is ClockMode.LOCKSTEP)
         clock = self.clock
         if not self._end_seen or clock is None or clock.t_ms == self._done_t_ms:
             return None

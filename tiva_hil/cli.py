@@ -15,6 +15,7 @@ SUBCOMMAND_MODULES: tuple[str, ...] = (
     "tiva_hil.study",
     "tiva_hil.view",
     "tiva_hil.replay",
+    "tiva_hil.campaign",
 )
 
 

@@ -30,7 +30,9 @@ from pathlib import Path
 import can
 from tqdm import tqdm
 
-from bridge.recording import Paths, RecordingOptions, SessionRecorder, pump_paths
+from bridge.recording import RecordingOptions, SessionRecorder, pump_paths
+from controllers.supervisor import ControllerStep
+from patient_emulator.emulator_core import EmulatorRecord
 from protocols import (
     BisFlags,
     BisProc1,
@@ -60,6 +62,9 @@ __all__ = ["ReplaySummary", "register", "replay_log"]
 
 _DRUG_OF_PUMP = {NODE_PROPOFOL_PUMP: "propofol", NODE_REMIFENTANIL_PUMP: "remifentanil"}
 _SOURCE = "replay"
+#: the entity path of each recorded field of the emulator's and the controller's records
+_EMULATOR = {name: path for name, _, path, _ in EmulatorRecord.ENTITIES}
+_CONTROLLER = {name: path for name, _, path, _ in ControllerStep.ENTITIES}
 
 
 @dataclass
@@ -193,21 +198,21 @@ class _Replayer:
             if frame.state is ClockState.FINISHED:
                 self.event(f"SIM_CLOCK: session finished at {frame.t_s:g} s", "INFO", wall)
         elif isinstance(frame, BisProc1):
-            rec.log_replay_frame(
+            rec.log_values(
                 self.t_s,
-                {Paths.MONITOR_BIS: frame.bis, Paths.MONITOR_SQI_PCT: frame.sqi_pct},
+                {_EMULATOR["bis_measured"]: frame.bis, _EMULATOR["sqi_pct"]: frame.sqi_pct},
                 wall_time_s=wall,
             )
         elif isinstance(frame, BisProc3):
             valid = 1.0 if BisFlags.BIS_VALID in frame.flags else 0.0
-            rec.log_replay_frame(self.t_s, {Paths.MONITOR_BIS_VALID: valid}, wall_time_s=wall)
+            rec.log_values(self.t_s, {_EMULATOR["bis_valid"]: valid}, wall_time_s=wall)
         elif isinstance(frame, PumpStatus):
             drug = _DRUG_OF_PUMP[frame.node_id]
-            p = pump_paths(drug)
-            rec.log_replay_frame(
+            p, alarms = pump_paths(drug), _EMULATOR[f"{drug}_alarms"]
+            rec.log_values(
                 self.t_s,
-                {p.reported_ml_h: frame.rate_ml_h, p.alarms: float(int(frame.alarms))},
-                states={p.state: frame.state},
+                {p.reported_ml_h: frame.rate_ml_h, alarms: float(int(frame.alarms))},
+                states={_EMULATOR[f"{drug}_state"]: frame.state},
                 wall_time_s=wall,
             )
             if self.alarms.get(drug, PumpAlarm(0)) != frame.alarms:
@@ -219,12 +224,12 @@ class _Replayer:
                     wall,
                 )
         elif isinstance(frame, PumpVolume):
-            p = pump_paths(_DRUG_OF_PUMP[frame.node_id])
-            rec.log_replay_frame(
+            drug = _DRUG_OF_PUMP[frame.node_id]
+            rec.log_values(
                 self.t_s,
                 {
-                    p.volume_infused_ml: frame.volume_infused_ml,
-                    p.syringe_remaining_ml: frame.syringe_remaining_ml,
+                    _EMULATOR[f"{drug}_infused_ul"]: frame.volume_infused_ml,
+                    pump_paths(drug).syringe_remaining_ml: frame.syringe_remaining_ml,
                 },
                 wall_time_s=wall,
             )
@@ -240,10 +245,8 @@ class _Replayer:
                     wall,
                 )
             if frame.command in (PumpCommand.SET_RATE, PumpCommand.KEEPALIVE):
-                rate = self.commanded_ml_h.get(drug)
-                rec.log_replay_frame(
-                    self.t_s, {pump_paths(drug).commanded_ml_h: rate}, wall_time_s=wall
-                )
+                commanded = {_CONTROLLER[f"{drug}_rate_ul_h"]: self.commanded_ml_h.get(drug)}
+                rec.log_values(self.t_s, commanded, wall_time_s=wall)
         elif isinstance(frame, Emcy):
             try:
                 code = EmcyCode(frame.error_code).name

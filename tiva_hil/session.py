@@ -53,7 +53,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
@@ -67,7 +67,7 @@ from bridge.processes.hub import HubProcess
 from controllers.registry import controller_label
 from patient_emulator.models.pk import Covariates
 from patient_emulator.models.spec import DEFAULT_COVARIATES
-from protocols.errors import DecodeError
+from protocols.errors import DecodeError, TivaHilError
 from protocols.frames import BisProc1, SimClock
 from protocols.ids import COB_BIS_PROC1, COB_SIM_CLOCK
 from protocols.session import (
@@ -111,6 +111,8 @@ SUMMARY_FILES: Final = {
 }
 #: how the emulator's devices reach the bus
 VIA: Final = ("can", "serial")
+#: the processes ``SessionConfig.kill`` may kill -9 at a simulation time
+KILLABLE: Final = ("controller", "emulator", "hub")
 GATEWAY_MODULE: Final = "bridge.processes.gateway"
 #: the pumps' deadman (cmd_timeout, controller heartbeat), ms (PROTOCOL.md 4.4); a serial
 #: session faster than real time scales it by its speed, so that it stays 3 s of wall time:
@@ -153,6 +155,9 @@ class SessionConfig:
     speed
         Real time at this many simulated seconds per wall second (None: lockstep over CAN,
         real time at speed 1 over serial).
+    kill
+        Fault injection: SIGKILL to the "controller", the "emulator" or the "hub" once the
+        bus's SIM_CLOCK reaches this simulation time, s.
     """
 
     out: Path
@@ -172,8 +177,11 @@ class SessionConfig:
     via: str = "can"
     speed: float | None = None
     progress: bool = False
+    kill: tuple[str, float] | None = None
 
     def __post_init__(self) -> None:
+        if self.kill is not None and self.kill[0] not in KILLABLE:
+            raise ValueError(f"kill: {self.kill[0]!r} is not one of {list(KILLABLE)}")
         if not (math.isfinite(self.minutes) and self.minutes > 0):
             raise ValueError(f"minutes: must be finite and > 0 min, got {self.minutes!r}")
         if self.via not in VIA:
@@ -211,6 +219,8 @@ class SessionResult:
     error: str | None = None
     gateways: tuple[ChildResult, ...] = ()
     verdict: Verdict | None = None
+    #: faults the session itself injected (a kill: its target and simulation time)
+    injected: dict[str, Any] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -221,7 +231,7 @@ class SessionResult:
         return tuple(c for c in (self.controller, self.emulator, *self.gateways) if c is not None)
 
 
-class _Interrupted(Exception):  # noqa: N818 (a signal, not an error)
+class _Interrupted(TivaHilError):  # noqa: N818 (a signal, not an error)
     """The session was interrupted while it waited for a child."""
 
 
@@ -480,6 +490,55 @@ class SessionProgress(can.Listener):  # type: ignore[misc]
             pass
 
 
+class _KillAt(can.Listener):  # type: ignore[misc]
+    """Fault injection: SIGKILL to one process of the session when SIM_CLOCK reaches t."""
+
+    def __init__(self, target: str, t_s: float, pid: Callable[[], int | None]) -> None:
+        self.target, self.t_s, self._pid = target, t_s, pid
+        self.killed_at_s: float | None = None
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if self.killed_at_s is not None or msg.arbitration_id != COB_SIM_CLOCK:
+            return
+        with contextlib.suppress(DecodeError):
+            t_s = SimClock.decode(COB_SIM_CLOCK, msg.data).t_s
+            pid = self._pid()
+            if t_s >= self.t_s and pid is not None:
+                self.killed_at_s = t_s
+                logger.warning("fault injection: kill -9 of the %s at t = %g s", self.target, t_s)
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGKILL)
+
+
+class _BusRecorder:
+    """Hands every frame of the session's bus to the CAN log (and the progress bar) from a
+    thread, as ``can.Notifier`` would; a bus that fails (a hub that dies) ends the thread with
+    one log line and is kept in :attr:`error`, instead of a traceback from the thread."""
+
+    def __init__(self, bus: can.BusABC, listeners: list[can.Listener]) -> None:
+        self.error: can.CanError | None = None
+        self._bus, self._listeners = bus, listeners
+        self._running = True
+        self._thread = threading.Thread(target=self._run, name="session-bus-log", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while self._running:
+            try:
+                msg = self._bus.recv(0.1)
+            except can.CanError as exc:
+                self.error = exc
+                logger.warning("session: the CAN log stopped, its bus failed: %s", exc)
+                return
+            if msg is not None:
+                for listener in self._listeners:
+                    listener(msg)
+
+    def stop(self) -> None:
+        self._running = False
+        self._thread.join(timeout=5.0)
+
+
 def run_session(config: SessionConfig, argv: Sequence[str] | None = None) -> SessionResult:
     """Run one session into ``config.out`` (see the module docstring).
 
@@ -497,6 +556,8 @@ def run_session(config: SessionConfig, argv: Sequence[str] | None = None) -> Ses
     gateways: list[_Child] = []
     interrupted = False
     error: str | None = None
+    recorder: _BusRecorder | None = None
+    killer: _KillAt | None = None
     with contextlib.ExitStack() as stack, _Interrupt() as interrupt:
         try:
             choice = resolve_bus(config.interface, config.channel, bitrate=config.bitrate)
@@ -511,8 +572,19 @@ def run_session(config: SessionConfig, argv: Sequence[str] | None = None) -> Ses
             listeners: list[can.Listener] = [writer]
             if config.progress:
                 listeners.append(stack.enter_context(SessionProgress(config)))
-            notifier = can.Notifier(bus_log, listeners, timeout=0.1)
-            stack.callback(notifier.stop)
+            if config.kill is not None:
+
+                def pid() -> int | None:
+                    target = config.kill[0] if config.kill else ""
+                    if target == "hub":
+                        return None if hub is None else hub.pid
+                    child = {"controller": controller, "emulator": emulator}[target]
+                    return None if child is None else child.process.pid
+
+                killer = _KillAt(config.kill[0], config.kill[1], pid)
+                listeners.append(killer)
+            recorder = _BusRecorder(bus_log, listeners)
+            stack.callback(recorder.stop)
             bus_args, env = _child_bus(choice, hub)
             try:
                 if config.via == "serial":
@@ -550,8 +622,14 @@ def run_session(config: SessionConfig, argv: Sequence[str] | None = None) -> Ses
         tuple(g.result() for g in gateways),
     )
     exit_codes = {c.name: c.exit_code for c in result.children}
-    verdict = session_verdict(out, config.minutes * 60.0, exit_codes, interrupted, error)
-    result = dataclasses.replace(result, verdict=verdict)
+    bus_lost = None if recorder is None or recorder.error is None else str(recorder.error)
+    verdict = session_verdict(
+        out, config.minutes * 60.0, exit_codes, interrupted, error, bus_lost=bus_lost
+    )
+    injected = {}
+    if killer is not None:
+        injected["kill"] = {"target": killer.target, "at_s": killer.killed_at_s}
+    result = dataclasses.replace(result, verdict=verdict, injected=injected)
     _write_session_files(config, result, choice, hub, argv, started_utc, started)
     return result
 
@@ -763,6 +841,7 @@ def _write_session_files(
         "wall_time_s": time.monotonic() - started,
         "ok": result.ok,
         "verdict": None if verdict is None else verdict.as_json(),
+        "injected": result.injected,
         "interrupted": result.interrupted,
         "config": {
             "controller": config.controller,
@@ -776,6 +855,7 @@ def _write_session_files(
             "emulator_args": list(config.emulator_args),
             "via": config.via,
             "speed": config.speed,
+            "kill": None if config.kill is None else list(config.kill),
         },
         "error": result.error,
         "bus": None

@@ -30,6 +30,7 @@ from patient_emulator.models.pk import (
 )
 from patient_emulator.models.spec import PatientSpec, nominal_spec
 from patient_emulator.patient import Patient
+from protocols.errors import TivaHilError
 
 INFUSION_COLUMNS: tuple[str, ...] = ("t_s", "propofol_mg_s", "remifentanil_ug_s")
 #: the longest schedule accepted (24 h): beyond it, a unit mistake is more likely than a case
@@ -38,7 +39,7 @@ MAX_DURATION_S = 86400.0
 _GRID_RTOL = 1e-9
 
 
-class InfusionError(ValueError):
+class InfusionError(TivaHilError, ValueError):
     """A bad infusion schedule: names the row (0-based), the column and the problem."""
 
     def __init__(self, row: int, column: str, problem: str) -> None:

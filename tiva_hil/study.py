@@ -77,6 +77,7 @@ from patient_emulator.models.population import (
     PatientDraw,
     draw_patient,
 )
+from protocols.errors import TivaHilError
 from tiva_hil.closed_loop import LinkMode, LoopRecord, LoopSettings, run_closed_loop
 from tiva_hil.metrics import TABLE_COLUMNS, InductionMetrics, markdown_table
 from tiva_hil.session_plot import BIS_GUIDES
@@ -92,7 +93,7 @@ RESULTS_DIR = "results"
 METRIC_FIELDS: tuple[str, ...] = tuple(f for f, _, _ in TABLE_COLUMNS)
 
 
-class StudyError(ValueError):
+class StudyError(TivaHilError, ValueError):
     """A bad study argument or an output folder that belongs to another study."""
 
 

@@ -40,7 +40,7 @@ from protocols.session import (
 __all__ = ["SAFETY_EVENT_KINDS", "Outcome", "Verdict", "read_safety_events", "session_verdict"]
 
 #: the controller's event kinds (``controller_events.csv``) that are safety events
-SAFETY_EVENT_KINDS = frozenset({"pump-alarm", "command-not-acknowledged"})
+SAFETY_EVENT_KINDS = frozenset({"pump-alarm"})
 SAFETY_EVENT_PREFIX = "safety-"
 
 
@@ -126,6 +126,7 @@ def session_verdict(
     exit_codes: dict[str, int | None],
     interrupted: bool = False,
     error: str | None = None,
+    bus_lost: str | None = None,
 ) -> Verdict:
     """The verdict of the session in folder ``out``.
 
@@ -140,6 +141,8 @@ def session_verdict(
         one that was not started or did not exit.
     interrupted, error
         The session was interrupted by the user; the session's own error (bus, start-up).
+    bus_lost
+        The session's own connection to the bus failed during the session (the hub died).
     """
     controller = _json(out / CONTROLLER_DIR / CONTROLLER_SUMMARY_FILE) or {}
     emulator = _json(out / EMULATOR_DIR / EMULATOR_SUMMARY_FILE) or {}
@@ -154,6 +157,8 @@ def session_verdict(
         return verdict(Outcome.INTERRUPTED, "stopped by the user")
     if error is not None:
         return verdict(Outcome.ERROR, error)
+    if bus_lost is not None:
+        return verdict(Outcome.PEER_LOST, f"the bus failed during the session: {bus_lost}")
     c_code = exit_codes.get(CONTROLLER_DIR)
     e_code = exit_codes.get(EMULATOR_DIR)
     for name, code in exit_codes.items():

@@ -49,6 +49,7 @@ import can
 
 from bridge.bus import add_bus_arguments, open_bus_from_args
 from bridge.controller_link import HEARTBEAT_TIMEOUT_S, ControllerLink, SdoReadError
+from bridge.faults import add_fault_arguments, wrap_faulty
 from bridge.processes import args as cli_args
 from bridge.recording import RecordingOptions, SessionRecorder, add_recording_arguments
 from controllers.base import Controller
@@ -64,7 +65,14 @@ from controllers.supervisor import (
 )
 from patient_emulator.models.population import draw_patient
 from patient_emulator.models.spec import DEFAULT_COVARIATES, nominal_spec
-from protocols.descriptions import PUMP_DRUGS, DrugCode
+from protocols.descriptions import (
+    OD_CONCENTRATION_UG_ML,
+    OD_DRUG_CODE,
+    OD_MAX_RATE,
+    PUMP_DRUGS,
+    DrugCode,
+)
+from protocols.errors import TivaHilError
 from protocols.frames import ClockMode, ClockState, NmtCommand, SimClock
 from protocols.ids import (
     DEVICE_NODE_IDS,
@@ -84,17 +92,15 @@ from protocols.session import (
 logger = logging.getLogger("tiva-controller")
 
 
-OD_DRUG_CODE: Final = 0x2000
-OD_CONCENTRATION: Final = 0x2001
-OD_MAX_RATE: Final = 0x2003
 #: how long the controller waits for the first SIM_CLOCK, s (monotonic)
 START_TIMEOUT_S: Final = 30.0
 _POLL_S: Final = 0.05
-#: heartbeat period before the first SIM_CLOCK, s (wall clock)
+#: the controller's heartbeat period when no tick sends it (before the first SIM_CLOCK, and
+#: while a lockstep tick waits for a frame that was lost), s of wall time
 _ANNOUNCE_PERIOD_S: Final = 1.0
 
 
-class BootRefusedError(RuntimeError):
+class BootRefusedError(TivaHilError, RuntimeError):
     """The devices are not what the controller was told (every mismatch in the message)."""
 
 
@@ -179,18 +185,18 @@ class ControllerProcess:
             for node in (NODE_PROPOFOL_PUMP, NODE_REMIFENTANIL_PUMP):
                 drug, _ = PUMP_DRUGS[node]
                 expected_conc = self.concentrations_ug_ml[node]
-                read_drug = self.link.sdo_read(node, OD_DRUG_CODE)
-                read_conc = self.link.sdo_read(node, OD_CONCENTRATION)
-                read_max = self.link.sdo_read(node, OD_MAX_RATE)
+                read_drug = self.link.sdo_read(node, *OD_DRUG_CODE)
+                read_conc = self.link.sdo_read(node, *OD_CONCENTRATION_UG_ML)
+                read_max = self.link.sdo_read(node, *OD_MAX_RATE)
                 if read_drug != drug:
                     mismatches.append(
-                        f"node 0x{node:02X}, object 0x{OD_DRUG_CODE:04X} (drug code): "
+                        f"node 0x{node:02X}, object 0x{OD_DRUG_CODE.index:04X} (drug code): "
                         f"expected {int(drug)} ({drug.name}), read {read_drug}"
                     )
                 if read_conc != expected_conc:
                     mismatches.append(
-                        f"node 0x{node:02X}, object 0x{OD_CONCENTRATION:04X} (concentration in "
-                        f"ug/mL): expected {expected_conc}, read {read_conc}"
+                        f"node 0x{node:02X}, object 0x{OD_CONCENTRATION_UG_ML.index:04X} "
+                        f"(concentration in ug/mL): expected {expected_conc}, read {read_conc}"
                     )
                 if not mismatches:
                     self.setups[node] = PumpSetup(node, DrugCode(read_drug), read_conc, read_max)
@@ -239,7 +245,7 @@ class ControllerProcess:
         started = time.monotonic()
         ticks = TickCompletion()
         released: float | None = None  # monotonic time of the last completed tick
-        announced: float | None = None  # monotonic time of the last heartbeat before a clock
+        announced: float | None = None  # monotonic time of the latest heartbeat sent
         while True:
             if signals.received is not None:
                 name = signal.Signals(signals.received).name
@@ -265,12 +271,13 @@ class ControllerProcess:
                     self.clients.update(frame, 0.0 if ticks.clock is None else ticks.clock.t_s)
                 complete = ticks.on_frame(frame)
                 if complete is not None:
-                    self.tick(complete)
-                    released = time.monotonic()
+                    self.tick(complete)  # sends the controller's heartbeat too
+                    released = announced = time.monotonic()
             clock = ticks.clock
             now = time.monotonic()
-            if clock is None and (announced is None or now - announced >= _ANNOUNCE_PERIOD_S):
-                # the emulator starts tick 0 once it has seen the controller's heartbeat
+            if announced is None or now - announced >= _ANNOUNCE_PERIOD_S:
+                # before the first SIM_CLOCK: the emulator starts tick 0 once it has seen it;
+                # while a lockstep tick waits for a lost frame: the controller is alive
                 self.link.heartbeat()
                 announced = now
             lockstep = clock is not None and clock.mode is ClockMode.LOCKSTEP
@@ -371,6 +378,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--log-level", default="INFO", help="logging level (%(default)s)")
     add_recording_arguments(parser)
     add_bus_arguments(parser)
+    add_fault_arguments(parser)
     return parser
 
 
@@ -416,6 +424,7 @@ def _write_summary(path: Path, outcome: Outcome, args: argparse.Namespace, proc:
                 {"t_s": t, "node_id": f"0x{e.node_id:02X}", "error_code": f"0x{e.error_code:04X}"}
                 for t, e in proc.clients.emcy_log
             ],
+            faults_injected=dict(getattr(proc.link.bus, "injected", {})),
             last_heartbeat_state={
                 f"0x{n:02X}": None if s is None else s.name
                 for n in DEVICE_NODE_IDS
@@ -453,7 +462,8 @@ def main(argv: list[str] | None = None) -> int:
             args.controller, _patient_spec(args), args.preset, solver_method=args.solver
         )
         link = ControllerLink(
-            open_bus_from_args(args), heartbeat_timeout_s=args.heartbeat_timeout_s
+            wrap_faulty(open_bus_from_args(args), args.faults, "tiva-controller"),
+            heartbeat_timeout_s=args.heartbeat_timeout_s,
         )
         proc = ControllerProcess(
             link,

@@ -52,6 +52,7 @@ import can
 import canopen
 
 from bridge.bus import add_bus_arguments, open_bus_from_args
+from bridge.faults import add_fault_arguments, wrap_faulty
 from bridge.node import BadFrame, Endpoint, Received
 from bridge.processes import args as cli_args
 from bridge.processes.pump_sdo import add_pump_sdo_server
@@ -61,6 +62,7 @@ from bridge.recording import (
     add_recording_arguments,
     install_exit_handlers,
 )
+from patient_emulator.device_faults import DEVICE_FAULT_KINDS, DeviceFault
 from patient_emulator.disturbances import PROFILES
 from patient_emulator.emulator_core import (
     PUMPS,
@@ -80,6 +82,7 @@ from protocols.frames import (
     ClockMode,
     ClockState,
     Emcy,
+    EmcyCode,
     Frame,
     Heartbeat,
     NmtCommand,
@@ -102,8 +105,10 @@ __all__ = ["Emulator", "ExitReason", "main"]
 
 logger = logging.getLogger("tiva-emulator")
 
-#: default wall-clock wait for SIM_ACK(t), s (session contract step 5)
-DEFAULT_ACK_TIMEOUT_S = 5.0
+#: default wall-clock wait for SIM_ACK(t), s (session contract step 5): shorter than the
+#: heartbeat time (3 s), so that a tick whose SIM_CLOCK, last frame or SIM_ACK was lost goes on
+#: before either process takes the other for lost
+DEFAULT_ACK_TIMEOUT_S = 2.0
 #: default wall-clock wait for the controller's first heartbeat, s
 DEFAULT_STARTUP_TIMEOUT_S = 60.0
 #: controller heartbeat timeout when no pump consumes it, ms (PROTOCOL.md 4.4: 3 periods)
@@ -112,6 +117,17 @@ DEFAULT_CONSUMER_HEARTBEAT_MS = 3000
 _POLL_S = 0.05
 #: CSV column added by the process to the core's record
 ACK_MISSED_COLUMN = "sim_ack_missed"
+
+
+#: the first dropped PUMP_CMD frames each get a log line, then every 100th
+_LOGGED_DROPS = 10
+
+
+def _emcy_name(code: int) -> str:
+    try:
+        return EmcyCode(code).name
+    except ValueError:
+        return "unknown code"
 
 
 class ExitReason(enum.Enum):
@@ -197,6 +213,8 @@ class Emulator:
         self._wall = wall_clock
         self.stop_requested = threading.Event()
         self.ack_misses = 0
+        self.dropped_commands = 0
+        self._controller_wall_s = wall_clock()  # wall time of the controller's latest frame
         self.stale_acks = 0
         self._t = 0.0  # the current tick's simulation time
         self._wall_t0: float | None = None  # real time: wall time of tick 0
@@ -253,11 +271,17 @@ class Emulator:
     # ------------------------------------------------------------------------------ handlers
 
     def _on_controller_heartbeat(self, received: Received) -> None:
+        self._controller_wall_s = self._wall()
         self.core.heartbeat_received(NODE_CONTROLLER, received.t_s)
+
+    def _controller_silent(self) -> bool:
+        """Lockstep: nothing from the controller for its heartbeat time of wall time."""
+        return self._wall() - self._controller_wall_s >= self.heartbeat_timeout_s
 
     def _on_ack(self, received: Received) -> None:
         frame = received.frame
         assert isinstance(frame, SimAck)
+        self._controller_wall_s = self._wall()
         if frame.t_ms == round(self._t * 1000) and frame.node_id == NODE_CONTROLLER:
             self._acked = True
         else:
@@ -273,6 +297,15 @@ class Emulator:
 
     def _on_dropped(self, cob_id: int, kind: BadFrame, t_s: float) -> None:
         node = cob_id - RPDO1_BASE
+        self.dropped_commands += 1
+        if self.dropped_commands <= _LOGGED_DROPS or self.dropped_commands % 100 == 0:
+            logger.warning(
+                "t = %g s: PUMP_CMD 0x%03X dropped: %s (%d dropped so far)",
+                t_s,
+                cob_id,
+                kind.value,
+                self.dropped_commands,
+            )
         if self.mode is ClockMode.LOCKSTEP:
             self._queue.append((node, None))
         else:
@@ -326,6 +359,13 @@ class Emulator:
         for frame in self.core.tick_frames(readings):
             if isinstance(frame, Emcy):
                 self._error_register[frame.node_id] = frame.error_register
+                logger.warning(
+                    "t = %g s: node 0x%02X EMCY 0x%04X (%s)",
+                    readings.t_s,
+                    frame.node_id,
+                    frame.error_code,
+                    _emcy_name(frame.error_code),
+                )
             self._send(frame)
 
     # ------------------------------------------------------------------------------ the run
@@ -362,7 +402,7 @@ class Emulator:
         if not seen:
             logger.error("no controller heartbeat within %.1f s", self.startup_timeout_s)
             return ExitReason.NO_CONTROLLER
-        self._wall_t0 = self._wall()
+        self._wall_t0 = self._controller_wall_s = self._wall()
         lockstep = self.mode is ClockMode.LOCKSTEP
         try:
             return self._ticks(lockstep, self._wall_t0)
@@ -392,9 +432,21 @@ class Emulator:
             if lockstep:  # frames wait for SIM_ACK(t)
                 self._acked = False
                 missed = not self._serve_until(
-                    lambda: self._acked, self._wall() + self.ack_timeout_s
+                    lambda: self._acked or self._controller_silent(),
+                    self._wall() + self.ack_timeout_s,
                 )
                 self._apply_queue()
+                if not self._acked and self._controller_silent():
+                    # the clock waits for the controller: its silence is measured on the wall
+                    core.heartbeat_silent(NODE_CONTROLLER)
+                    logger.error(
+                        "t = %g s: controller silent for %.1f s of wall time (heartbeat lost): "
+                        "pumps in their deadman fallback, stopping",
+                        self._t,
+                        self.heartbeat_timeout_s,
+                    )
+                    self._emit(True)
+                    return ExitReason.CONTROLLER_LOST
                 if missed and not self.stop_requested.is_set():
                     self.ack_misses += 1
                     logger.warning(
@@ -430,6 +482,8 @@ class Emulator:
             "last_tick_s": self.core.t_s,
             "mode": self.mode.name,
             "sim_ack_misses": self.ack_misses,
+            "dropped_pump_commands": self.dropped_commands,
+            "faults_injected": dict(getattr(self.endpoint.bus, "injected", {})),
             "stale_sim_acks": self.stale_acks,
             "frames_received": counts.received,
             "frames_delivered": counts.delivered,
@@ -543,6 +597,15 @@ def build_parser() -> argparse.ArgumentParser:
         "(bridge.processes.emulator_serial) instead of CAN nodes; tiva-bridge connects them",
     )
     parser.add_argument(
+        "--device-fault",
+        type=cli_args.checked(DeviceFault.parse),
+        action="append",
+        default=[],
+        metavar="KIND@T[:D]",
+        help="inject a device fault: " + ", ".join(DEVICE_FAULT_KINDS) + " at T s for D s "
+        "(e.g. occlusion@120:20; see patient_emulator.device_faults)",
+    )
+    parser.add_argument(
         "--unplug",
         type=_unplug_arg,
         action="append",
@@ -560,6 +623,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--log-level", default="INFO", help="logging level (%(default)s)")
     add_recording_arguments(parser)
+    add_fault_arguments(parser)
     return parser
 
 
@@ -629,7 +693,13 @@ def main(argv: list[str] | None = None) -> int:
         recording = RecordingOptions.from_args(args)
     except ValueError as exc:
         parser.error(f"--no-rrd, --connect: {exc}")
-    settings = EmulatorSettings(noise=NoiseConfig(enabled=args.noise), disturbance=args.disturbance)
+    settings = EmulatorSettings(
+        noise=NoiseConfig(enabled=args.noise),
+        disturbance=args.disturbance,
+        faults=tuple(args.device_fault),
+    )
+    for fault in settings.faults:
+        logger.warning("device fault to inject: %s", fault)
     rng = noise_generator(args.seed or 0, args.index or 0) if args.noise else None
     core = EmulatorCore(spec, settings, rng)
     try:
@@ -642,7 +712,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.unplug and not args.serial_faces:
         parser.error("--unplug: needs --serial-faces")
     try:
-        bus = open_bus_from_args(args)
+        bus = wrap_faulty(open_bus_from_args(args), args.faults, "tiva-emulator")
     except (can.CanError, ValueError) as exc:
         print(f"tiva-emulator: error: cannot open the bus: {exc}", file=sys.stderr)
         return ExitReason.BUS_FAILED.code

@@ -109,14 +109,7 @@ from bridge.serial_ne1000 import (
     Ne1000DriverError,
     quantise_rate_ul_h,
 )
-from patient_emulator.pump import (
-    CommandResult,
-    ErrorRegister,
-    PumpConfig,
-    PumpEmcyCode,
-    PumpError,
-    SyringePump,
-)
+from patient_emulator.pump import CommandResult, PumpConfig, PumpError, SyringePump
 from protocols.descriptions import DrugCode, bis_monitor_object_dictionary
 from protocols.frames import (
     NO_VALUE,
@@ -125,6 +118,8 @@ from protocols.frames import (
     BisProc2,
     BisProc3,
     Emcy,
+    EmcyCode,
+    ErrorRegister,
     Heartbeat,
     NmtCommand,
     NmtState,
@@ -143,8 +138,7 @@ from protocols.ids import (
     heartbeat_cob_id,
     pump_cmd_cob_id,
 )
-from protocols.ne1000 import AlarmCode
-from protocols.ne1000 import PumpStatus as Ne1000Status
+from protocols.ne1000 import AlarmCode, Ne1000Status
 from protocols.session import READY, GatewayExit
 
 __all__ = [
@@ -220,6 +214,19 @@ class GatewayClock:
             value = offset + t_s + ahead
         self._last = max(self._last, value)
         return self._last
+
+
+def _run(gateway: PumpGateway | MonitorGateway, shutdown: Callable[[], None]) -> int:
+    """Step ``gateway`` until a stop request (then ``shutdown``); returns the exit code."""
+    try:
+        while not gateway.stop_requested.is_set():
+            gateway.step()
+    except can.CanError as exc:
+        logger.error("node 0x%02X: the bus failed: %s", gateway.node_id, exc)
+        return 1
+    finally:
+        shutdown()
+    return 0
 
 
 # ------------------------------------------------------------------------------------ pump
@@ -400,7 +407,7 @@ class PumpGateway:
         except (Ne1000DriverError, ValueError) as exc:  # refused (?OOR, ?NA...) or unsendable
             logger.warning("node 0x%02X: %s: %s", self.node_id, what, exc)
             self._rejected = True
-            self._emcy(PumpEmcyCode.COMMAND_REJECTED, ErrorRegister.MANUFACTURER)
+            self._emcy(EmcyCode.COMMAND_REJECTED, ErrorRegister.MANUFACTURER)
         return False
 
     def _raise_fault(self, bit: PumpAlarm, text: str) -> None:
@@ -412,9 +419,9 @@ class PumpGateway:
             logger.error("node 0x%02X: t = %.3f s: %s", self.node_id, t, text)
             self.fault_events.append((t, text))
             if bit is PumpAlarm.COMMAND_TIMEOUT:
-                self._emcy(PumpEmcyCode.COMM_FAULT, ErrorRegister.COMMUNICATION)
+                self._emcy(EmcyCode.HEARTBEAT, ErrorRegister.COMMUNICATION)
             else:
-                self._emcy(PumpEmcyCode.OCCLUSION, ErrorRegister.MANUFACTURER)
+                self._emcy(EmcyCode.OCCLUSION, ErrorRegister.MANUFACTURER)
             self._publish_status()  # PUMP_STATUS on change
 
     def _try_clear_fault(self) -> None:
@@ -424,7 +431,7 @@ class PumpGateway:
             logger.warning("node 0x%02X: CLEAR_ALARM: the pump still fails: %s", self.node_id, exc)
             return
         self._fault_bits = PumpAlarm(0)
-        self._emcy(PumpEmcyCode.ERROR_RESET, ErrorRegister.NONE)
+        self._emcy(EmcyCode.NO_ERROR, ErrorRegister.NONE)
 
     def _wants_running(self) -> bool:
         m = self.model
@@ -492,7 +499,7 @@ class PumpGateway:
 
     # ---------------------------------------------------------------- frames
 
-    def _emcy(self, code: PumpEmcyCode, register: ErrorRegister) -> None:
+    def _emcy(self, code: EmcyCode, register: ErrorRegister) -> None:
         self._error_register = int(register)
         self.endpoint.send(Emcy(self.node_id, int(code), int(register)))
 
@@ -577,15 +584,7 @@ class PumpGateway:
 
     def run(self) -> int:
         """Step until a stop request (then stop the pump); returns the exit code."""
-        try:
-            while not self.stop_requested.is_set():
-                self.step()
-        except can.CanError as exc:
-            logger.error("node 0x%02X: the bus failed: %s", self.node_id, exc)
-            return 1
-        finally:
-            self.shutdown()
-        return 0
+        return _run(self, self.shutdown)
 
     def shutdown(self) -> None:
         """Stop the real pump (if it answers) and close the port."""
@@ -752,15 +751,7 @@ class MonitorGateway:
                 self._last_sent_s = now
 
     def run(self) -> int:
-        try:
-            while not self.stop_requested.is_set():
-                self.step()
-        except can.CanError as exc:
-            logger.error("node 0x%02X: the bus failed: %s", self.node_id, exc)
-            return 1
-        finally:
-            self.driver.close()
-        return 0
+        return _run(self, lambda: self.driver.close())
 
 
 # ------------------------------------------------------------------------------------ the CLI

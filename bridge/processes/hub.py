@@ -13,7 +13,7 @@ import subprocess
 import sys
 import threading
 from pathlib import Path
-from types import FrameType, TracebackType
+from types import FrameType
 from typing import Self
 
 from bridge.hub import (
@@ -23,6 +23,7 @@ from bridge.hub import (
     STOP_TIMEOUT_S,
     Hub,
     HubStartError,
+    Startable,
     hub_url,
     wait_until_accepting,
 )
@@ -31,7 +32,7 @@ from protocols.session import HUB_READY
 logger = logging.getLogger(__name__)
 
 
-class HubProcess:
+class HubProcess(Startable):
     """The hub as a child process, ``python -m bridge.processes.hub --port P``.
 
     Parameters
@@ -148,17 +149,6 @@ class HubProcess:
                 process.wait()
         if process.stdout is not None:
             process.stdout.close()
-
-    def __enter__(self) -> Self:
-        return self.start()
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.stop()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -11,7 +11,7 @@ import canopen
 
 from bridge.node import Endpoint
 from patient_emulator.pump import PumpConfig, PumpError, PumpStateError
-from protocols.descriptions import pump_object_dictionary
+from protocols.descriptions import OD_CONSUMER_HEARTBEAT, OD_ERROR_REGISTER, pump_object_dictionary
 
 __all__ = ["add_pump_sdo_server"]
 
@@ -20,21 +20,18 @@ logger = logging.getLogger(__name__)
 # SDO abort codes (CiA 301)
 _ABORT_VALUE_RANGE = 0x06090030
 _ABORT_DEVICE_STATE = 0x08000022
-# the CiA 301 consumer heartbeat entry (0x1016:1): producer node id << 16 | time in ms
-_OD_CONSUMER_HEARTBEAT = (0x1016, 1)
-_OD_ERROR_REGISTER = 0x1001
 
 
 _PUMP_OD_FIELDS: dict[tuple[int, int], str] = {
     f.metadata["od"]: f.name
     for f in dataclasses.fields(PumpConfig)
-    if f.metadata["od"] != _OD_CONSUMER_HEARTBEAT
+    if f.metadata["od"] != OD_CONSUMER_HEARTBEAT
 }
 
 
 def _config_value(config: PumpConfig, index: int, subindex: int) -> int | None:
     """The OD value of ``config`` at (index, subindex), None if it is not a config object."""
-    if (index, subindex) == _OD_CONSUMER_HEARTBEAT:
+    if (index, subindex) == OD_CONSUMER_HEARTBEAT:
         return config.consumer_heartbeat_entry
     name = _PUMP_OD_FIELDS.get((index, subindex))
     return None if name is None else int(getattr(config, name))
@@ -42,7 +39,7 @@ def _config_value(config: PumpConfig, index: int, subindex: int) -> int | None:
 
 def _configured(config: PumpConfig, index: int, subindex: int, value: int) -> PumpConfig | None:
     """``config`` with the OD write applied (None: not a config object). Raises PumpError."""
-    if (index, subindex) == _OD_CONSUMER_HEARTBEAT:
+    if (index, subindex) == OD_CONSUMER_HEARTBEAT:
         return dataclasses.replace(
             config, heartbeat_producer_id=(value >> 16) & 0xFF, consumer_heartbeat_ms=value & 0xFFFF
         )
@@ -72,7 +69,7 @@ def add_pump_sdo_server(
     local = endpoint.add_sdo_server(node, pump_object_dictionary(node), serving)
 
     def read(index: int, subindex: int, od: Any) -> int | None:
-        if index == _OD_ERROR_REGISTER:
+        if index == OD_ERROR_REGISTER.index:
             return error_register()
         return _config_value(config(), index, subindex)
 

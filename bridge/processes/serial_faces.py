@@ -84,8 +84,8 @@ from protocols.frames import BisFlags, NmtCommand, NmtState, PumpCommand, PumpSt
 from protocols.ne1000 import (
     AlarmCode,
     ErrorCode,
+    Ne1000Status,
     PumpDirection,
-    PumpStatus,
     RateUnit,
     Reply,
     VolumeUnit,
@@ -312,10 +312,10 @@ class Ne1000Face(_PtyFace):
         return self._alarm
 
     @property
-    def status_character(self) -> PumpStatus:
+    def status_character(self) -> Ne1000Status:
         """What the next status reply carries (ALARM while an alarm is pending)."""
         if self._alarm is not None:
-            return PumpStatus.ALARM
+            return Ne1000Status.ALARM
         return self._prompt()
 
     @property
@@ -408,7 +408,7 @@ class Ne1000Face(_PtyFace):
         self._alarm = code
         if self.safe_mode:
             self._counts["auto_alarms"] += 1
-            self._send(Reply(self._address, PumpStatus.ALARM, alarm=code))
+            self._send(Reply(self._address, Ne1000Status.ALARM, alarm=code))
 
     # ---------------------------------------------------------------- commands
 
@@ -443,7 +443,7 @@ class Ne1000Face(_PtyFace):
         self._restart_watchdog()
         if self._alarm is not None:
             code, self._alarm = self._alarm, None
-            self._reply(Reply(self._address, PumpStatus.ALARM, alarm=code))
+            self._reply(Reply(self._address, Ne1000Status.ALARM, alarm=code))
             if code is AlarmCode.STALLED:
                 self._model(PumpCommand.CLEAR_ALARM)
                 if self._pump.state is PumpState.ALARM:  # the cause persists: still pending
@@ -567,10 +567,10 @@ class Ne1000Face(_PtyFace):
     def _infusing(self) -> bool:
         return self._pump.state in (PumpState.INFUSING, PumpState.BOLUS)
 
-    def _prompt(self) -> PumpStatus:
+    def _prompt(self) -> Ne1000Status:
         if self._infusing():
-            return PumpStatus.INFUSING
-        return PumpStatus.PAUSED if self._paused else PumpStatus.STOPPED
+            return Ne1000Status.INFUSING
+        return Ne1000Status.PAUSED if self._paused else Ne1000Status.STOPPED
 
     def _model(self, command: PumpCommand, argument: int = 0, *, t_s: float | None = None) -> None:
         """Send a command to the model at ``t_s`` (default the face's time), after KEEPALIVEs

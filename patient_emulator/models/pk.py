@@ -23,6 +23,8 @@ import numpy as np
 import numpy.typing as npt
 import scipy.linalg
 
+from protocols.errors import TivaHilError
+
 FloatArray = npt.NDArray[np.float64]
 
 N_PK_STATES = 4  # C1, C2, C3, Ce
@@ -45,7 +47,7 @@ class Drug(enum.Enum):
     REMIFENTANIL = "remifentanil"
 
 
-class CovariateError(ValueError):
+class CovariateError(TivaHilError, ValueError):
     """A covariate is outside the validity range of a model (names the field, range, value)."""
 
 

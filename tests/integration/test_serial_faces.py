@@ -42,7 +42,7 @@ from patient_emulator.monitor import BisMonitor, LeadOff
 from patient_emulator.pump import PROPOFOL_PUMP, SyringePump
 from protocols import bis_vista, ne1000
 from protocols.frames import PumpState
-from protocols.ne1000 import AlarmCode, ErrorCode, PumpStatus
+from protocols.ne1000 import AlarmCode, ErrorCode, Ne1000Status
 
 HANG_S = 10.0  # a deadline that only catches hangs
 
@@ -267,20 +267,20 @@ def test_driver_session_with_the_emulated_pump(rig: Rig) -> None:
         with rig.runner.lock:
             assert rig.pump.set_rate_ul_h == 12_340
         driver.clear_infused()
-        assert driver.run() is PumpStatus.INFUSING
+        assert driver.run() is Ne1000Status.INFUSING
         assert driver.set_rate(654_321) == 654_300  # while running, same unit (654.3 mL/h)
         assert driver.rate_ul_h() == 654_300
         with rig.runner.lock:
             assert rig.pump.rate_ul_h == 654_300
         wait_for(lambda: rig.pump.infused_ul > 20.0, "some volume infused")
-        assert driver.stop() is PumpStatus.PAUSED
+        assert driver.stop() is Ne1000Status.PAUSED
         with rig.runner.lock:
             assert rig.pump.state is PumpState.STOPPED
             model_ul = Decimal(rig.pump.infused_ul)
         # DIS is the model's volume on the pump's 4-digit grid (26.59 mm: mL)
         expected = ne1000.quantise_number(model_ul / 1000, "dis") * 1000
         assert driver.infused_ul() == expected
-        assert driver.stop() is PumpStatus.STOPPED
+        assert driver.stop() is Ne1000Status.STOPPED
         counters = driver.counters
     assert counters.comm_faults == 0
     # the power-on reset alarm of a basic-mode pump costs start() exactly one timeout
@@ -317,7 +317,7 @@ def test_driver_keeps_the_watchdog_alive_then_the_pump_stops(rig: Rig) -> None:
         with pytest.raises(Ne1000AlarmError) as caught:
             driver.status()  # the reply acknowledges the alarm
         assert caught.value.alarm is AlarmCode.SAFE_MODE_TIMEOUT
-        assert driver.status() is PumpStatus.STOPPED
+        assert driver.status() is Ne1000Status.STOPPED
 
 
 def test_corrupted_bytes_are_counted_and_recovered(rig: Rig) -> None:
@@ -327,7 +327,7 @@ def test_corrupted_bytes_are_counted_and_recovered(rig: Rig) -> None:
         # towards the pump: a flipped bit fails the CRC, the pump answers ?COM, the driver resends
         with rig.runner.lock:
             rig.face.corrupt_rx()
-        assert driver.run() is PumpStatus.INFUSING
+        assert driver.run() is Ne1000Status.INFUSING
         after_rx = driver.counters
         assert after_rx.com_errors - base.com_errors == 1
         assert after_rx.retries - base.retries == 1
@@ -335,14 +335,14 @@ def test_corrupted_bytes_are_counted_and_recovered(rig: Rig) -> None:
         # towards the driver: a bad CRC is dropped and counted, the retry gets the answer
         with rig.runner.lock:
             rig.face.corrupt_tx()
-        assert driver.status() is PumpStatus.INFUSING
+        assert driver.status() is Ne1000Status.INFUSING
         after_tx = driver.counters
         assert after_tx.bad_checksum - after_rx.bad_checksum == 1
         assert after_tx.timeouts - after_rx.timeouts == 1
         # noise on the line, with a start byte and a length that claims the next reply
         with rig.runner.lock:
             rig.face.inject_tx(b"\x02\x30zz\xff\x00noise")
-        assert driver.stop() is PumpStatus.PAUSED
+        assert driver.stop() is Ne1000Status.PAUSED
         after_noise = driver.counters
         assert after_noise.discarded_bytes > after_tx.discarded_bytes
         assert after_noise.comm_faults == 0

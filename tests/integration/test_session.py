@@ -344,14 +344,20 @@ def test_killing_the_emulator_is_detected_by_the_controller(tmp_path: Path) -> N
 
 
 def test_killing_the_controller_is_detected_by_the_emulator(tmp_path: Path) -> None:
+    """Default settings: in lockstep the clock waits for the dead controller, so the emulator
+    measures its silence on the wall clock (3 s, its heartbeat time), within the session's
+    grace."""
     out = tmp_path / "session"
-    process = start_session(
-        out, minutes=60.0, emulator_args=["--ack-timeout-s", "0.5"], grace_s=10.0
-    )
+    process = start_session(out, minutes=60.0)
     pids = wait_for_rows(out, 30, process)
     os.kill(pids["controller"], signal.SIGKILL)
     assert finish(process) == 1
-    children = session_json(out)["children"]
+    session = session_json(out)
+    assert session["verdict"]["outcome"] == "peer-lost"
+    assert session["verdict"]["cause"] == "the controller was killed by SIGKILL"
+    assert session["verdict"]["complete"] is False
+    assert "induction" not in json.loads((out / "metrics.json").read_text())
+    children = session["children"]
     assert children["controller"]["exit_code"] == -signal.SIGKILL
     assert children["emulator"]["exit_code"] == 3  # tiva-emulator: controller heartbeat lost
     assert children["emulator"]["signals_sent"] == []
@@ -466,3 +472,26 @@ def test_sigterm_stops_the_controller_with_its_records(tmp_path: Path, hub: HubP
     assert summary["exit_code"] == 143 and summary["reason"] == "SIGTERM received"
     assert rows(tmp_path / "controller_steps.csv") == []
     assert (tmp_path / "controller.rrd").stat().st_size > 0
+
+
+def test_killing_the_hub_is_a_lost_peer_without_tracebacks(tmp_path: Path) -> None:
+    out = tmp_path / "session"
+    process = start_session(out, minutes=60.0)
+    pids = wait_for_rows(out, 30, process)
+    os.kill(pids["hub"], signal.SIGKILL)
+    try:
+        output, _ = process.communicate(timeout=SESSION_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        pytest.fail("the session did not end after its hub died")
+    assert process.returncode == 1
+    session = session_json(out)
+    assert session["verdict"]["outcome"] == "peer-lost", session["verdict"]
+    assert session["verdict"]["cause"].startswith("the bus failed during the session")
+    for log in (output, *(p.read_text() for p in out.glob("*.log"))):
+        assert "Traceback" not in log
+    # both processes noticed by themselves and left their records
+    for name in ("controller", "emulator"):
+        assert session["children"][name]["exit_code"] == 1, session["children"][name]
+        assert session["children"][name]["signals_sent"] == []
+    assert_complete_folder(out)

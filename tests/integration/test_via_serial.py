@@ -76,7 +76,7 @@ sys.exit(0 if result.ok else 1)
 """
 
 
-def _session(out: Path, **config: Any) -> None:
+def _session(out: Path, expected_exit: int = 0, **config: Any) -> None:
     done = subprocess.run(
         [sys.executable, "-c", RUNNER, json.dumps({"out": str(out), **config})],
         stdin=subprocess.DEVNULL,
@@ -84,7 +84,7 @@ def _session(out: Path, **config: Any) -> None:
         text=True,
         timeout=SESSION_TIMEOUT_S,
     )
-    assert done.returncode == 0, f"session {out} failed:\n{done.stdout}\n{done.stderr}"
+    assert done.returncode == expected_exit, f"session {out} failed:\n{done.stdout}\n{done.stderr}"
 
 
 @pytest.fixture(scope="module")
@@ -94,6 +94,7 @@ def sessions(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     _session(direct, controller="pid", minutes=MINUTES)
     _session(
         serial,
+        1,  # not ok: the unplugged pump's alarm is a safety event
         controller="pid",
         minutes=MINUTES,
         via="serial",
@@ -136,7 +137,13 @@ def grid_step_ul_h(rate_ul_h: int) -> int:
 def test_the_session_ran_through_the_bridges(sessions: tuple[Path, Path]) -> None:
     _, serial = sessions
     session = json.loads((serial / "session.json").read_text())
-    assert session["ok"] and session["config"]["via"] == "serial"
+    assert session["config"]["via"] == "serial"
+    verdict = session["verdict"]
+    assert verdict["outcome"] == "safety-event" and verdict["complete"], verdict
+    # the unplugged pump (fault injection at UNPLUG_S) is the first safety event
+    first = verdict["safety_events"][0]
+    assert (first["node_id"], first["kind"]) == ("0x21", "pump-alarm")
+    assert float(first["t_s"]) >= UNPLUG_S
     children = session["children"]
     for name in ("controller", "emulator", "bridge_0x21", "bridge_0x22", "bridge_0x30"):
         assert children[name]["exit_code"] == 0, name

@@ -212,9 +212,11 @@ def test_a_lockstep_tick_runs_on_the_monitor_heartbeat_after_its_clock() -> None
 
 
 def test_a_heartbeat_that_passes_the_clock_completes_the_next_tick_when_it_comes() -> None:
-    # through gateways the monitor's heartbeat of tick 1 arrives before SIM_CLOCK(1): the old
-    # rule (the heartbeat after the clock) skipped tick 1
-    order = [_clock(0), _heartbeat(0x30), _heartbeat(0x30), _clock(1), _clock(2), _heartbeat(0x30)]
+    # through gateways (real time) the monitor's heartbeat of tick 1 arrives before
+    # SIM_CLOCK(1): the old rule (the heartbeat after the clock) skipped tick 1
+    rt = ClockMode.REAL_TIME
+    beat = _heartbeat(0x30)
+    order = [_clock(0, rt), beat, beat, _clock(1, rt), _clock(2, rt), beat]
     assert _completed(order) == [0, 1000, 2000]
 
 
@@ -225,3 +227,18 @@ def test_each_tick_runs_once_and_boot_heartbeats_complete_nothing() -> None:
     assert _completed(order) == [0]
     # the pump heartbeats are not the tick's end
     assert _completed([_clock(5), _heartbeat(0x21), _heartbeat(0x22)]) == []
+
+
+def test_a_repeated_monitor_heartbeat_does_not_complete_the_next_lockstep_tick() -> None:
+    """Heartbeats carry no E2E counter, so a bus that duplicates a frame delivers the monitor's
+    heartbeat twice: in lockstep the second must not complete tick t + 1 on its clock alone
+    (before that tick's device frames arrived)."""
+    ticks = TickCompletion()
+    beat = Heartbeat(0x30, NmtState.OPERATIONAL)
+    lockstep = ClockMode.LOCKSTEP
+    assert ticks.on_frame(SimClock(1000, lockstep, ClockState.RUNNING)) is None
+    assert ticks.on_frame(beat) is not None
+    assert ticks.on_frame(beat) is None  # the repeat
+    assert ticks.on_frame(SimClock(2000, lockstep, ClockState.RUNNING)) is None
+    done = ticks.on_frame(beat)
+    assert done is not None and done.t_ms == 2000

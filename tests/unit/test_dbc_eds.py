@@ -11,6 +11,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from protocols import descriptions
 from protocols.descriptions import (
     BIS_MONITOR_EDS,
     DBC,
@@ -306,6 +307,31 @@ def test_pump_objects_have_the_protocol_defaults(node_id: int) -> None:
     assert od[0x2002].data_type == canopen.objectdictionary.UNSIGNED16
     assert od[0x2001].data_type == canopen.objectdictionary.UNSIGNED32
     assert od[0x2000].data_type == canopen.objectdictionary.UNSIGNED8
+
+
+#: every object protocols.descriptions names (OD_*): its ParameterName and DataType in the EDS
+NAMED_OBJECTS = {
+    "OD_ERROR_REGISTER": ("Error register", canopen.objectdictionary.UNSIGNED8),
+    "OD_CONSUMER_HEARTBEAT": ("Consumer heartbeat time 1", canopen.objectdictionary.UNSIGNED32),
+    "OD_DRUG_CODE": ("Drug code", canopen.objectdictionary.UNSIGNED8),
+    "OD_CONCENTRATION_UG_ML": ("Concentration", canopen.objectdictionary.UNSIGNED32),
+    "OD_SYRINGE_VOLUME": ("Syringe volume", canopen.objectdictionary.UNSIGNED16),
+    "OD_MAX_RATE": ("Maximum rate", canopen.objectdictionary.UNSIGNED32),
+    "OD_CMD_TIMEOUT": ("Command timeout", canopen.objectdictionary.UNSIGNED16),
+    "OD_FALLBACK": ("Fallback policy", canopen.objectdictionary.UNSIGNED8),
+    "OD_HOLD_MAX": ("Hold maximum", canopen.objectdictionary.UNSIGNED16),
+}
+
+
+def test_the_named_objects_are_those_of_the_eds() -> None:
+    named = {k: v for k, v in vars(descriptions).items() if k.startswith("OD_")}
+    assert set(named) == set(NAMED_OBJECTS)
+    od = canopen.import_od(str(SYRINGE_PUMP_EDS), PUMP_NODE_IDS[0])
+    for name, (index, subindex) in named.items():
+        entry = od[index][subindex] if subindex else od[index]
+        assert isinstance(entry, canopen.objectdictionary.ODVariable), name
+        assert (entry.index, entry.subindex) == (index, subindex), name
+        assert (entry.name, entry.data_type) == NAMED_OBJECTS[name], name
 
 
 def test_pump_od_refuses_a_non_pump_node() -> None:

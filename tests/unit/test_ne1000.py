@@ -24,8 +24,8 @@ from protocols.ne1000 import (
     Ne1000Error,
     Ne1000Parser,
     Ne1000PumpParser,
+    Ne1000Status,
     PumpDirection,
-    PumpStatus,
     Rate,
     RateData,
     RateUnit,
@@ -130,7 +130,7 @@ def test_address_limits() -> None:
     with pytest.raises(ValueError, match=r"address: 100 outside 0..99"):
         Run(100)
     with pytest.raises(ValueError, match=r"address: -1 outside 0..99"):
-        Reply(-1, PumpStatus.STOPPED)
+        Reply(-1, Ne1000Status.STOPPED)
 
 
 # --------------------------------------------------------------------------------------------
@@ -139,137 +139,137 @@ def test_address_limits() -> None:
 
 TRANSCRIPT = [
     # (command value, command frame, reply value, reply frame)
-    (Status(0), "02 05 30 36 53 03", Reply(0, PumpStatus.STOPPED), "02 07 30 30 53 aa a6 03"),
+    (Status(0), "02 05 30 36 53 03", Reply(0, Ne1000Status.STOPPED), "02 07 30 30 53 aa a6 03"),
     (
         Version(0),
         "02 08 30 56 45 52 48 09 03",
-        Reply(0, PumpStatus.STOPPED, "NE1000V3.928"),
+        Reply(0, Ne1000Status.STOPPED, "NE1000V3.928"),
         "02 13 30 30 53 4e 45 31 30 30 30 56 33 2e 39 32 38 27 22 03",
     ),
     (
         SafeMode(0, 10),
         "02 0a 30 53 41 46 31 30 63 be 03",
-        Reply(0, PumpStatus.STOPPED),
+        Reply(0, Ne1000Status.STOPPED),
         "02 07 30 30 53 aa a6 03",
     ),
     (
         SafeMode(0),
         "02 08 30 53 41 46 3d 88 03",
-        Reply(0, PumpStatus.STOPPED, "10"),
+        Reply(0, Ne1000Status.STOPPED, "10"),
         "02 09 30 30 53 31 30 27 6e 03",
     ),
     (
         Diameter(0, Decimal("26.59")),
         "02 0d 30 44 49 41 32 36 2e 35 39 57 ef 03",
-        Reply(0, PumpStatus.STOPPED),
+        Reply(0, Ne1000Status.STOPPED),
         "02 07 30 30 53 aa a6 03",
     ),
     (
         Diameter(0),
         "02 08 30 44 49 41 02 35 03",
-        Reply(0, PumpStatus.STOPPED, "26.59"),
+        Reply(0, Ne1000Status.STOPPED, "26.59"),
         "02 0c 30 30 53 32 36 2e 35 39 22 e5 03",
     ),
     (
         Direction(0, PumpDirection.INFUSE),
         "02 0b 30 44 49 52 49 4e 46 91 86 03",
-        Reply(0, PumpStatus.STOPPED),
+        Reply(0, Ne1000Status.STOPPED),
         "02 07 30 30 53 aa a6 03",
     ),
     (
         Direction(0),
         "02 08 30 44 49 52 20 67 03",
-        Reply(0, PumpStatus.STOPPED, "INF"),
+        Reply(0, Ne1000Status.STOPPED, "INF"),
         "02 0a 30 30 53 49 4e 46 48 78 03",
     ),
     (
         Rate(0, Decimal("12.5"), RateUnit.ML_H),
         "02 0e 30 52 41 54 31 32 2e 35 4d 48 d6 d5 03",
-        Reply(0, PumpStatus.STOPPED),
+        Reply(0, Ne1000Status.STOPPED),
         "02 07 30 30 53 aa a6 03",
     ),
     (
         Rate(0),
         "02 08 30 52 41 54 38 cb 03",
-        Reply(0, PumpStatus.STOPPED, "12.50MH"),
+        Reply(0, Ne1000Status.STOPPED, "12.50MH"),
         "02 0e 30 30 53 31 32 2e 35 30 4d 48 3f e1 03",
     ),
     (
         Rate(0, Decimal("9999"), RateUnit.ML_MIN),
         "02 0e 30 52 41 54 39 39 39 39 4d 4d 58 26 03",
-        Reply(0, PumpStatus.STOPPED, error=ErrorCode.OUT_OF_RANGE),
+        Reply(0, Ne1000Status.STOPPED, error=ErrorCode.OUT_OF_RANGE),
         "02 0b 30 30 53 3f 4f 4f 52 23 3f 03",
     ),
     (
         Volume(0, unit=VolumeUnit.ML),
         "02 0a 30 56 4f 4c 4d 4c d7 5d 03",
-        Reply(0, PumpStatus.STOPPED),
+        Reply(0, Ne1000Status.STOPPED),
         "02 07 30 30 53 aa a6 03",
     ),
     (
         Volume(0, Decimal("5")),
         "02 09 30 56 4f 4c 35 41 87 03",
-        Reply(0, PumpStatus.STOPPED),
+        Reply(0, Ne1000Status.STOPPED),
         "02 07 30 30 53 aa a6 03",
     ),
     (
         Volume(0),
         "02 08 30 56 4f 4c 54 3d 03",
-        Reply(0, PumpStatus.STOPPED, "5.000ML"),
+        Reply(0, Ne1000Status.STOPPED, "5.000ML"),
         "02 0e 30 30 53 35 2e 30 30 30 4d 4c d8 73 03",
     ),
     (
         Dispensed(0),
         "02 08 30 44 49 53 30 46 03",
-        Reply(0, PumpStatus.STOPPED, "I1.234W0.000ML"),
+        Reply(0, Ne1000Status.STOPPED, "I1.234W0.000ML"),
         "02 15 30 30 53 49 31 2e 32 33 34 57 30 2e 30 30 30 4d 4c a7 ea 03",
     ),
     (
         ClearDispensed(0, PumpDirection.INFUSE),
         "02 0b 30 43 4c 44 49 4e 46 46 ae 03",
-        Reply(0, PumpStatus.STOPPED),
+        Reply(0, Ne1000Status.STOPPED),
         "02 07 30 30 53 aa a6 03",
     ),
     (
         Run(0),
         "02 08 30 52 55 4e 44 07 03",
-        Reply(0, PumpStatus.INFUSING),
+        Reply(0, Ne1000Status.INFUSING),
         "02 07 30 30 49 19 dd 03",
     ),
     (
         Run(0),
         "02 08 30 52 55 4e 44 07 03",
-        Reply(0, PumpStatus.INFUSING, error=ErrorCode.NOT_APPLICABLE),
+        Reply(0, Ne1000Status.INFUSING, error=ErrorCode.NOT_APPLICABLE),
         "02 0a 30 30 49 3f 4e 41 21 3b 03",
     ),
     (
         Run(12),
         "02 09 31 32 52 55 4e 0f d0 03",
-        Reply(12, PumpStatus.INFUSING),
+        Reply(12, Ne1000Status.INFUSING),
         "02 07 31 32 49 48 8f 03",
     ),
     (
         Stop(0),
         "02 08 30 53 54 50 b3 f9 03",
-        Reply(0, PumpStatus.STOPPED),
+        Reply(0, Ne1000Status.STOPPED),
         "02 07 30 30 53 aa a6 03",
     ),
     (
         Status(0),
         "02 05 30 36 53 03",
-        Reply(0, PumpStatus.ALARM, alarm=AlarmCode.SAFE_MODE_TIMEOUT),
+        Reply(0, Ne1000Status.ALARM, alarm=AlarmCode.SAFE_MODE_TIMEOUT),
         "02 09 30 30 41 3f 54 05 40 03",
     ),
     (
         Status(0),
         "02 05 30 36 53 03",
-        Reply(0, PumpStatus.ALARM, alarm=AlarmCode.RESET),
+        Reply(0, Ne1000Status.ALARM, alarm=AlarmCode.RESET),
         "02 09 30 30 41 3f 52 65 86 03",
     ),
     (
         Stop(0),
         "02 08 30 53 54 50 b3 f9 03",
-        Reply(0, PumpStatus.STOPPED, error=ErrorCode.IGNORED),
+        Reply(0, Ne1000Status.STOPPED, error=ErrorCode.IGNORED),
         "02 0b 30 30 53 3f 49 47 4e cb 8b 03",
     ),
 ]
@@ -312,7 +312,7 @@ def test_unknown_command_and_bad_arguments_name_the_reply_error() -> None:
             ne1000.decode_command(payload)
         assert info.value.reply_error is code, payload
     # An error reply for the syntax case is the bare "?" (hand-written frame above).
-    assert Reply(0, PumpStatus.STOPPED, error=ErrorCode.SYNTAX).encode() == h(
+    assert Reply(0, Ne1000Status.STOPPED, error=ErrorCode.SYNTAX).encode() == h(
         "02 08 30 30 53 3f 75 1c 03"
     )
 
@@ -331,13 +331,13 @@ def test_decode_reply_rejects_malformed() -> None:
 
 def test_reply_value_invariants() -> None:
     with pytest.raises(ValueError, match=r"ALARM needs an alarm code"):
-        Reply(0, PumpStatus.ALARM)
+        Reply(0, Ne1000Status.ALARM)
     with pytest.raises(ValueError, match=r"ALARM needs an alarm code"):
-        Reply(0, PumpStatus.STOPPED, alarm=AlarmCode.STALLED)
+        Reply(0, Ne1000Status.STOPPED, alarm=AlarmCode.STALLED)
     with pytest.raises(ValueError, match=r"error reply"):
-        Reply(0, PumpStatus.STOPPED, "x", error=ErrorCode.IGNORED)
+        Reply(0, Ne1000Status.STOPPED, "x", error=ErrorCode.IGNORED)
     with pytest.raises(ValueError, match=r"use error"):
-        Reply(0, PumpStatus.STOPPED, "?OOR")
+        Reply(0, Ne1000Status.STOPPED, "?OOR")
 
 
 def test_reply_data_types() -> None:
@@ -390,10 +390,10 @@ def test_command_value_invariants() -> None:
     with pytest.raises(ValueError, match=r"^status: 'Q' is not one of"):
         Reply(0, "Q")  # type: ignore[arg-type]
     assert Reply(0, "A", alarm="T") == Reply(  # type: ignore[arg-type]
-        0, PumpStatus.ALARM, alarm=AlarmCode.SAFE_MODE_TIMEOUT
+        0, Ne1000Status.ALARM, alarm=AlarmCode.SAFE_MODE_TIMEOUT
     )
     with pytest.raises(ValueError, match="data: 'é' is not printable ASCII"):
-        Reply(0, PumpStatus.STOPPED, "é")
+        Reply(0, Ne1000Status.STOPPED, "é")
     with pytest.raises(TypeError, match=r"timeout_s: 1\.5 is not an int"):
         SafeMode(0, 1.5)  # type: ignore[arg-type]
     assert Rate(0, Decimal("12.5")).text() == "0RAT12.5"  # unit kept by the pump
@@ -534,7 +534,7 @@ class ScriptedPump:
     def __init__(self, address: int) -> None:
         self.address = address
         self.parser = Ne1000PumpParser()
-        self.status = PumpStatus.STOPPED
+        self.status = Ne1000Status.STOPPED
         self.pending_alarm: AlarmCode | None = AlarmCode.RESET  # power-on reset
         self.diameter_mm = Decimal("14.43")
         self.direction = PumpDirection.INFUSE
@@ -568,7 +568,7 @@ class ScriptedPump:
     def answer(self, command: ne1000.Command) -> Reply:
         if self.pending_alarm is not None:
             alarm, self.pending_alarm = self.pending_alarm, None
-            return Reply(self.address, PumpStatus.ALARM, alarm=alarm)
+            return Reply(self.address, Ne1000Status.ALARM, alarm=alarm)
         data = ""
         if isinstance(command, Version):
             data = VersionData(1000, 3, 928).text()
@@ -606,11 +606,11 @@ class ScriptedPump:
                 Decimal("0"), self.dispensed.withdrawn, self.dispensed.unit
             )
         elif isinstance(command, Run):
-            if self.status is PumpStatus.INFUSING:
+            if self.status is Ne1000Status.INFUSING:
                 return Reply(self.address, self.status, error=ErrorCode.NOT_APPLICABLE)
-            self.status = PumpStatus.INFUSING
+            self.status = Ne1000Status.INFUSING
         elif isinstance(command, Stop):
-            self.status = PumpStatus.STOPPED
+            self.status = Ne1000Status.STOPPED
         return Reply(self.address, self.status, data)
 
 
@@ -841,7 +841,7 @@ def test_parser_never_crashes_on_arbitrary_bytes(data: bytes, cuts: list[int]) -
 def test_basic_mode_encodings() -> None:
     assert Run(0).encode_basic() == b"0RUN\r"
     assert Rate(3, Decimal("12.5"), RateUnit.ML_H).encode_basic() == b"3RAT12.5MH\r"
-    assert Reply(0, PumpStatus.INFUSING).encode_basic() == h("02 30 30 49 03")
+    assert Reply(0, Ne1000Status.INFUSING).encode_basic() == h("02 30 30 49 03")
 
 
 def test_pump_parser_mixed_framings() -> None:

@@ -20,16 +20,22 @@ from patient_emulator.pump import (
     PROPOFOL_PUMP,
     REMIFENTANIL_PUMP,
     CommandResult,
-    ErrorRegister,
     FallbackPolicy,
     PumpConfig,
-    PumpEmcyCode,
     PumpError,
     PumpStateError,
     SyringePump,
 )
 from protocols.descriptions import DrugCode, pump_object_dictionary
-from protocols.frames import EmcyCode, NmtCommand, NmtState, PumpAlarm, PumpCommand, PumpState
+from protocols.frames import (
+    EmcyCode,
+    ErrorRegister,
+    NmtCommand,
+    NmtState,
+    PumpAlarm,
+    PumpCommand,
+    PumpState,
+)
 from protocols.frames import PumpStatus as PumpStatusFrame
 from protocols.frames import PumpVolume as PumpVolumeFrame
 from protocols.ids import NODE_PROPOFOL_PUMP, NODE_REMIFENTANIL_PUMP
@@ -80,7 +86,7 @@ def operational(config: PumpConfig = PROPOFOL_PUMP, t_s: float = 0.0) -> Syringe
     return pump
 
 
-def codes(pump: SyringePump) -> list[PumpEmcyCode]:
+def codes(pump: SyringePump) -> list[EmcyCode]:
     return [e.code for e in pump.take_emcy()]
 
 
@@ -327,7 +333,7 @@ def test_set_rate_above_the_maximum_is_rejected() -> None:
     assert status.cmd_seq_ack == 2
     assert status.rate_ul_h == 100_000
     (event,) = pump.take_emcy()
-    assert event.code == PumpEmcyCode.COMMAND_REJECTED == 0xFF01
+    assert event.code == EmcyCode.COMMAND_REJECTED == 0xFF01
     assert event.t_s == 1.0
     assert "rate_ul_h: 1200001 exceeds the maximum 1200000 uL/h" in event.text
     assert event.error_register == ErrorRegister.GENERIC | ErrorRegister.MANUFACTURER
@@ -348,12 +354,12 @@ def test_repeats_of_a_command_are_ignored() -> None:
     # the same CmdSeq for another command is a sender error
     assert pump.handle_command(2.0, C.SET_RATE, 5, 2000) is CommandResult.REJECTED
     assert pump.set_rate_ul_h == 1000
-    assert codes(pump) == [PumpEmcyCode.COMMAND_REJECTED]
+    assert codes(pump) == [EmcyCode.COMMAND_REJECTED]
     assert pump.status.cmd_seq_ack == 5
     # a repeat of a rejected command is not re-evaluated (no second EMCY)
     assert pump.handle_command(3.0, C.RUN, 6, 1) is CommandResult.REJECTED  # argument must be 0
     assert pump.handle_command(4.0, C.RUN, 6, 1) is CommandResult.REPEAT
-    assert codes(pump) == [PumpEmcyCode.COMMAND_REJECTED]
+    assert codes(pump) == [EmcyCode.COMMAND_REJECTED]
     assert pump.state is PumpState.STOPPED
     # CmdSeq wraps: 255 then 0 are new commands
     assert pump.handle_command(5.0, C.SET_RATE, 255, 10) is CommandResult.ACCEPTED
@@ -553,7 +559,7 @@ def test_near_empty_at_ten_percent_and_empty_stops_at_exact_volume() -> None:
     assert pump.status.alarms & PumpAlarm.SYRINGE_NEAR_EMPTY
     assert pump.state is PumpState.INFUSING
     (event,) = pump.take_emcy()
-    assert (event.code, event.t_s) == (PumpEmcyCode.NEAR_EMPTY, 90.0)
+    assert (event.code, event.t_s) == (EmcyCode.NEAR_EMPTY, 90.0)
     assert event.error_register == ErrorRegister.GENERIC | ErrorRegister.MANUFACTURER
     for t in range(90, 100):
         driver.send(float(t), C.KEEPALIVE)
@@ -569,7 +575,7 @@ def test_near_empty_at_ten_percent_and_empty_stops_at_exact_volume() -> None:
     assert status.rate_ul_h == 0
     assert status.alarms == PumpAlarm.SYRINGE_NEAR_EMPTY | PumpAlarm.SYRINGE_EMPTY
     (event,) = pump.take_emcy()
-    assert (event.code, event.t_s) == (PumpEmcyCode.EMPTY, 100.0)
+    assert (event.code, event.t_s) == (EmcyCode.EMPTY, 100.0)
     assert pump.volume.syringe_remaining_x10_ml == 0
     assert pump.volume.volume_infused_ul == 10_000
 
@@ -588,8 +594,8 @@ def test_default_syringe_at_maximum_rate_hand_computed() -> None:
     assert delivery.volume_ul == pytest.approx(1000.0 / 3.0, rel=1e-9)
     assert delivery.mean_drug_rate_ug_s == pytest.approx(1000.0 / 3.0 * 20.0 / 1.5, rel=1e-9)
     assert [(e.code, e.t_s) for e in pump.take_emcy()] == [
-        (PumpEmcyCode.NEAR_EMPTY, pytest.approx(135.0)),
-        (PumpEmcyCode.EMPTY, pytest.approx(150.0)),
+        (EmcyCode.NEAR_EMPTY, pytest.approx(135.0)),
+        (EmcyCode.EMPTY, pytest.approx(150.0)),
     ]
     assert pump.infused_ul == pytest.approx(50_000.0, rel=1e-12)
 
@@ -623,10 +629,10 @@ def test_loading_a_partly_filled_syringe_raises_near_empty() -> None:
     pump = operational(SMALL)
     pump.load_syringe(0.0, 500.0)
     assert pump.status.alarms == PumpAlarm.SYRINGE_NEAR_EMPTY
-    assert codes(pump) == [PumpEmcyCode.NEAR_EMPTY]
+    assert codes(pump) == [EmcyCode.NEAR_EMPTY]
     pump.load_syringe(1.0)
     assert pump.status.alarms == NO_ALARM
-    assert codes(pump) == [PumpEmcyCode.ERROR_RESET]
+    assert codes(pump) == [EmcyCode.NO_ERROR]
 
 
 # ------------------------------------------------------------------------------ deadman
@@ -650,7 +656,7 @@ def test_deadman_stop_policy() -> None:
     assert status.rate_ul_h == 0
     assert pump.set_rate_ul_h == 0
     (event,) = pump.take_emcy()
-    assert (event.code, event.t_s) == (PumpEmcyCode.COMM_FAULT, 5.0)
+    assert (event.code, event.t_s) == (EmcyCode.HEARTBEAT, 5.0)
     assert event.code == 0x8130
     assert event.error_register == ErrorRegister.GENERIC | ErrorRegister.COMMUNICATION
 
@@ -675,13 +681,13 @@ def test_deadman_hold_policy_respects_hold_max() -> None:
     assert status.state is PumpState.INFUSING
     assert status.rate_ul_h == 36_000
     assert status.alarms == PumpAlarm.COMMAND_TIMEOUT
-    assert codes(pump) == [PumpEmcyCode.COMM_FAULT]
+    assert codes(pump) == [EmcyCode.HEARTBEAT]
     pump.advance(200.0)
     assert pump.state is PumpState.ALARM
     assert pump.rate_ul_h == 0
     assert pump.infused_ul == pytest.approx(650.0, abs=1e-9)  # 65 s at 10 uL/s
     (event,) = pump.take_emcy()
-    assert (event.code, event.t_s) == (PumpEmcyCode.HOLD_EXPIRED, 65.0)
+    assert (event.code, event.t_s) == (EmcyCode.HOLD_EXPIRED, 65.0)
 
 
 def test_hold_with_zero_hold_max_or_nothing_running_stops_at_once() -> None:
@@ -726,7 +732,7 @@ def test_leaving_comm_fault_during_hold() -> None:
     status = pump.status
     assert status.state is PumpState.INFUSING
     assert status.alarms == PumpAlarm.COMMAND_REJECTED  # the SET_RATE rejection, until published
-    assert codes(pump) == [PumpEmcyCode.COMMAND_REJECTED, PumpEmcyCode.ERROR_RESET]
+    assert codes(pump) == [EmcyCode.COMMAND_REJECTED, EmcyCode.NO_ERROR]
     driver.keepalive_until(11, 100, heartbeat=True)
     assert pump.state is PumpState.INFUSING  # the hold deadline (63 s) is gone
     assert pump.infused_ul == pytest.approx(1000.0, abs=1e-9)
@@ -782,7 +788,7 @@ def test_heartbeat_loss_enters_comm_fault() -> None:
     assert pump.status.alarms == PumpAlarm.COMMAND_TIMEOUT
     assert pump.infused_ul == pytest.approx(50.0, abs=1e-9)
     (event,) = pump.take_emcy()
-    assert (event.code, event.t_s) == (PumpEmcyCode.COMM_FAULT, 5.0)
+    assert (event.code, event.t_s) == (EmcyCode.HEARTBEAT, 5.0)
     assert "heartbeat" in event.text
     # cannot clear while the heartbeat is still missing
     assert driver.send(9.0, C.CLEAR_ALARM) is CommandResult.REJECTED
@@ -816,7 +822,7 @@ def test_three_consecutive_dropped_frames_are_an_e2e_fault() -> None:
     assert status.alarms == PumpAlarm.E2E_FAULT
     assert status.alarms & COMM_FAULT
     (event,) = pump.take_emcy()
-    assert (event.code, event.t_s) == (PumpEmcyCode.COMM_FAULT, 0.7)
+    assert (event.code, event.t_s) == (EmcyCode.HEARTBEAT, 0.7)
     assert event.error_register == ErrorRegister.GENERIC | ErrorRegister.COMMUNICATION
     assert pump.infused_ul == pytest.approx(7.0, abs=1e-9)
     # a valid frame ends the loss; CLEAR_ALARM then leaves the fault
@@ -860,8 +866,8 @@ def test_several_fault_causes_each_send_an_emcy_once() -> None:
     assert pump.status.alarms == PumpAlarm.E2E_FAULT | PumpAlarm.COMMAND_TIMEOUT
     assert pump.state is PumpState.INFUSING
     assert [(e.code, e.t_s) for e in pump.take_emcy()] == [
-        (PumpEmcyCode.COMM_FAULT, 0.3),
-        (PumpEmcyCode.COMM_FAULT, 3.0),
+        (EmcyCode.HEARTBEAT, 0.3),
+        (EmcyCode.HEARTBEAT, 3.0),
     ]
     pump.advance(100.0)
     assert pump.state is PumpState.ALARM
@@ -892,16 +898,14 @@ def test_occlusion_stops_and_clear_needs_the_cause_gone() -> None:
     assert driver.send(1.5, C.RUN) is CommandResult.REJECTED
     assert driver.send(1.5, C.CLEAR_ALARM) is CommandResult.REJECTED
     events = pump.take_emcy()
-    assert [e.code for e in events] == [PumpEmcyCode.OCCLUSION] + [
-        PumpEmcyCode.COMMAND_REJECTED
-    ] * 2
+    assert [e.code for e in events] == [EmcyCode.OCCLUSION] + [EmcyCode.COMMAND_REJECTED] * 2
     assert "cause persists: occlusion present" in events[2].text
     assert events[0].error_register == ErrorRegister.GENERIC | ErrorRegister.MANUFACTURER
     pump.set_occlusion(1.8, False)
     assert pump.status.alarms == PumpAlarm.OCCLUSION | PumpAlarm.COMMAND_REJECTED  # latched
     assert driver.send(1.9, C.CLEAR_ALARM) is CommandResult.ACCEPTED
     assert pump.state is PumpState.STOPPED
-    assert codes(pump) == [PumpEmcyCode.ERROR_RESET]
+    assert codes(pump) == [EmcyCode.NO_ERROR]
     assert pump.publish_status(2.0).alarms == PumpAlarm.COMMAND_REJECTED
     assert pump.status.alarms == NO_ALARM
 
@@ -926,11 +930,9 @@ def test_clear_alarm_with_nothing_to_clear_is_accepted() -> None:
 
 
 def test_emcy_table_lists_every_code() -> None:
-    assert set(EMCY_CODES) == set(PumpEmcyCode)
-    assert PumpEmcyCode.COMM_FAULT == EmcyCode.HEARTBEAT == 0x8130
-    assert PumpEmcyCode.COMMAND_REJECTED == EmcyCode.COMMAND_REJECTED == 0xFF01
-    assert PumpEmcyCode.ERROR_RESET == EmcyCode.NO_ERROR == 0
-    assert len({int(c) for c in PumpEmcyCode}) == len(PumpEmcyCode)
+    assert set(EMCY_CODES) == set(EmcyCode) - {EmcyCode.BIS_INVALID_OR_STALE}
+    assert (EmcyCode.NO_ERROR, EmcyCode.HEARTBEAT, EmcyCode.COMMAND_REJECTED) == (0, 0x8130, 0xFF01)
+    assert len({int(c) for c in EmcyCode}) == len(EmcyCode)
 
 
 def test_status_changed_indication() -> None:

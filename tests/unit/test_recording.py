@@ -8,7 +8,7 @@ import subprocess
 import sys
 import textwrap
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -374,6 +374,18 @@ def test_logging_after_close_is_dropped_and_counted(tmp_path: Path) -> None:
         rec.log_controller_step(0.0, bis_measured=50.0, propofol_mg_s=0.0, remifentanil_ug_s=0.0)
     assert rec.n_dropped_after_close == 1 and rec.closed
     assert verify(tmp_path / "controller.rrd").returncode == 0
+
+
+def test_the_records_describe_their_fields_on_the_recording_entities() -> None:
+    from controllers.supervisor import ControllerStep
+    from patient_emulator.emulator_core import EmulatorRecord
+
+    known = {v for k, v in vars(Paths).items() if k.isupper()}
+    known |= {p for d in ("propofol", "remifentanil") for p in vars(pump_paths(d)).values()}
+    for record in (EmulatorRecord, ControllerStep):
+        names = {f.name for f in fields(record)}
+        for name, _, path, how in record.ENTITIES:
+            assert name in names and path in known and how in ("scalar", "state", "alarms"), name
 
 
 def test_bad_input_is_refused_with_the_field() -> None:

@@ -28,7 +28,7 @@ from bridge.serial_ne1000 import (
     quantise_rate_ul_h,
 )
 from protocols import bis_vista, ne1000
-from protocols.ne1000 import AlarmCode, ErrorCode, PumpStatus, RateUnit, Reply
+from protocols.ne1000 import AlarmCode, ErrorCode, Ne1000Status, RateUnit, Reply
 
 REPLY_TIMEOUT_S = 0.2  # generous: a scripted reply is immediate, a silent one costs this
 
@@ -86,7 +86,7 @@ class ScriptedPump:
         os.close(self._slave)
 
 
-def ok(status: PumpStatus = PumpStatus.STOPPED, data: str = "") -> bytes:
+def ok(status: Ne1000Status = Ne1000Status.STOPPED, data: str = "") -> bytes:
     return Reply(0, status, data).encode()
 
 
@@ -162,9 +162,9 @@ def answers(payload: bytes) -> bytes | None:
     if text.startswith("0VER"):
         return ok(data="NE1000V3.928")
     if text == "0RUN":
-        return ok(PumpStatus.INFUSING)
+        return ok(Ne1000Status.INFUSING)
     if text == "0STP":
-        return ok(PumpStatus.PAUSED)
+        return ok(Ne1000Status.PAUSED)
     if text == "0DIS":
         return ok(data="I1.234W0.000ML")
     if text == "0RAT":
@@ -189,12 +189,12 @@ def test_command_transcript(peer) -> None:  # type: ignore[no-untyped-def]
         driver.set_direction()
         assert driver.set_rate(12_345) == 12_340
         driver.set_volume(Decimal("5"))
-        assert driver.run() is PumpStatus.INFUSING
+        assert driver.run() is Ne1000Status.INFUSING
         assert driver.rate_ul_h() == 12_340
         assert driver.infused_ul() == 1_234
         driver.clear_infused()
-        assert driver.status() is PumpStatus.STOPPED
-        assert driver.stop() is PumpStatus.PAUSED
+        assert driver.status() is Ne1000Status.STOPPED
+        assert driver.stop() is Ne1000Status.PAUSED
         counters = driver.counters
     assert pump.received == [
         b"0DIA26.59",
@@ -220,7 +220,7 @@ def test_start_retries_saf_after_the_power_on_alarm(peer) -> None:  # type: igno
     def respond(payload: bytes) -> bytes | None:
         if alarm_pending[0]:
             alarm_pending[0] = False  # the alarm reply acknowledges it
-            return Reply(0, PumpStatus.ALARM, alarm=AlarmCode.RESET).encode()
+            return Reply(0, Ne1000Status.ALARM, alarm=AlarmCode.RESET).encode()
         return answers(payload)
 
     pump = peer(respond)
@@ -241,7 +241,7 @@ def test_start_from_basic_mode_recovers_by_retry(peer) -> None:  # type: ignore[
     def respond(payload: bytes) -> bytes | None:
         if first[0]:
             first[0] = False
-            return Reply(0, PumpStatus.ALARM, alarm=AlarmCode.RESET).encode_basic()
+            return Reply(0, Ne1000Status.ALARM, alarm=AlarmCode.RESET).encode_basic()
         return answers(payload)
 
     pump = peer(respond)
@@ -277,12 +277,12 @@ def test_com_error_reply_is_retried_and_counted(peer) -> None:  # type: ignore[n
     def respond(payload: bytes) -> bytes | None:
         if failures[0]:
             failures[0] -= 1
-            return Reply(0, PumpStatus.STOPPED, error=ErrorCode.COMMUNICATION).encode()
+            return Reply(0, Ne1000Status.STOPPED, error=ErrorCode.COMMUNICATION).encode()
         return answers(payload)
 
     pump = peer(respond)
     with driver_on(pump) as driver:
-        assert driver.run() is PumpStatus.INFUSING
+        assert driver.run() is Ne1000Status.INFUSING
         counters = driver.counters
     assert pump.received == [b"0RUN"] * 3
     assert (counters.com_errors, counters.retries, counters.comm_faults) == (2, 2, 0)
@@ -300,7 +300,7 @@ def test_corrupted_reply_is_counted_and_the_retry_recovers(peer) -> None:  # typ
 
     pump = peer(respond)
     with driver_on(pump) as driver:
-        assert driver.run() is PumpStatus.INFUSING
+        assert driver.run() is Ne1000Status.INFUSING
         counters = driver.counters
     assert (counters.bad_checksum, counters.timeouts, counters.retries) == (1, 1, 1)
     assert counters.discarded_bytes >= 4  # the noise twice, and the damaged frame's STX
@@ -315,7 +315,7 @@ def test_corrupted_reply_is_counted_and_the_retry_recovers(peer) -> None:  # typ
     ],
 )
 def test_error_replies_raise_named_errors(peer, code: ErrorCode, meaning: str) -> None:  # type: ignore[no-untyped-def]
-    pump = peer(lambda payload: Reply(0, PumpStatus.INFUSING, error=code).encode())
+    pump = peer(lambda payload: Reply(0, Ne1000Status.INFUSING, error=code).encode())
     with driver_on(pump) as driver, pytest.raises(Ne1000RejectedError) as caught:
         driver.set_rate(600_000)
     assert caught.value.code is code
@@ -325,7 +325,7 @@ def test_error_replies_raise_named_errors(peer, code: ErrorCode, meaning: str) -
 
 
 def test_alarm_reply_raises_and_auto_alarm_becomes_an_event(peer) -> None:  # type: ignore[no-untyped-def]
-    alarm = Reply(0, PumpStatus.ALARM, alarm=AlarmCode.SAFE_MODE_TIMEOUT).encode()
+    alarm = Reply(0, Ne1000Status.ALARM, alarm=AlarmCode.SAFE_MODE_TIMEOUT).encode()
     pump = peer(lambda payload: alarm)
     clock = FakeClock(50.0)
     with driver_on(pump, clock=clock) as driver:
@@ -339,7 +339,7 @@ def test_alarm_reply_raises_and_auto_alarm_becomes_an_event(peer) -> None:  # ty
         with pytest.raises(Ne1000AlarmError, match=r"'0': pump in alarm A\?T"):
             driver.status()
         events = driver.take_events()
-        assert driver.last_status is PumpStatus.ALARM
+        assert driver.last_status is Ne1000Status.ALARM
         counters = driver.counters
     assert events == [
         Ne1000AlarmEvent(51.0, AlarmCode.SAFE_MODE_TIMEOUT, solicited=False),
@@ -351,27 +351,27 @@ def test_alarm_reply_raises_and_auto_alarm_becomes_an_event(peer) -> None:  # ty
 def test_two_frames_in_one_read_are_both_handled(peer) -> None:  # type: ignore[no-untyped-def]
     """A reply and an auto-alarm in one write: the first answers, the second is kept and
     handled (as an unprompted frame) before the next command."""
-    alarm = Reply(0, PumpStatus.ALARM, alarm=AlarmCode.STALLED).encode()
+    alarm = Reply(0, Ne1000Status.ALARM, alarm=AlarmCode.STALLED).encode()
     sent = [False]
 
     def respond(payload: bytes) -> bytes | None:
         if not sent[0]:
             sent[0] = True
-            return ok(PumpStatus.INFUSING) + alarm
+            return ok(Ne1000Status.INFUSING) + alarm
         return ok()
 
     pump = peer(respond)
     with driver_on(pump, clock=FakeClock(3.0)) as driver:
-        assert driver.status() is PumpStatus.INFUSING
-        assert driver.status() is PumpStatus.STOPPED
+        assert driver.status() is Ne1000Status.INFUSING
+        assert driver.status() is Ne1000Status.STOPPED
         assert driver.take_events() == [Ne1000AlarmEvent(3.0, AlarmCode.STALLED, False)]
         assert driver.counters.unsolicited == 1
 
 
 def test_reply_of_another_address_is_not_taken(peer) -> None:  # type: ignore[no-untyped-def]
-    pump = peer(lambda payload: Reply(1, PumpStatus.INFUSING).encode() + ok(PumpStatus.STOPPED))
+    pump = peer(lambda payload: Reply(1, Ne1000Status.INFUSING).encode() + ok(Ne1000Status.STOPPED))
     with driver_on(pump) as driver:
-        assert driver.status() is PumpStatus.STOPPED
+        assert driver.status() is Ne1000Status.STOPPED
         assert driver.counters.bad_replies == 1
 
 
