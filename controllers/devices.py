@@ -12,7 +12,17 @@ from __future__ import annotations
 import dataclasses
 
 from controllers.supervisor import PumpObservation, TickInputs
-from protocols.frames import BisProc1, BisProc2, BisProc3, Emcy, Frame, PumpStatus, PumpVolume
+from protocols.frames import (
+    BisProc1,
+    BisProc2,
+    BisProc3,
+    Emcy,
+    Frame,
+    Heartbeat,
+    NmtState,
+    PumpStatus,
+    PumpVolume,
+)
 from protocols.ids import DEVICE_NODE_IDS, PUMP_NODE_IDS
 
 __all__ = ["DeviceClients", "MonitorClient", "PumpClient"]
@@ -77,6 +87,8 @@ class DeviceClients:
         self._emcy: list[Emcy] = []
         #: every device EMCY received, with the simulation time, s
         self.emcy_log: list[tuple[float, Emcy]] = []
+        #: each device's NMT state in its latest heartbeat
+        self.nmt: dict[int, NmtState] = {}
 
     def update(self, frame: Frame, t_s: float) -> None:
         """Take one delivered frame received at simulation time ``t_s`` (others are ignored)."""
@@ -87,6 +99,8 @@ class DeviceClients:
         elif isinstance(frame, Emcy) and frame.node_id in DEVICE_NODE_IDS:
             self._emcy.append(frame)
             self.emcy_log.append((t_s, frame))
+        elif isinstance(frame, Heartbeat) and frame.node_id in DEVICE_NODE_IDS:
+            self.nmt[frame.node_id] = frame.state
 
     def tick_inputs(self, t_s: float) -> TickInputs:
         """The inputs of tick ``t_s``; hands over (and forgets) the pending EMCY frames."""
@@ -98,4 +112,5 @@ class DeviceClients:
             bis3=self.monitor.bis3,
             pumps={node: pump.observation() for node, pump in self.pumps.items()},
             emcy=emcy,
+            nmt=dict(self.nmt),
         )

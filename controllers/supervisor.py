@@ -41,6 +41,7 @@ from pathlib import Path
 from typing import IO, Final
 
 from controllers.base import Controller, Diagnostics
+from controllers.safety import SAFETY_OBJECTS, SafetyFinding, SafetyKind, SafetyMonitor
 from protocols.descriptions import PUMP_DRUGS, DrugCode
 from protocols.frames import (
     BisFlags,
@@ -48,6 +49,7 @@ from protocols.frames import (
     BisProc3,
     Emcy,
     EmcyCode,
+    NmtState,
     PumpAlarm,
     PumpCmd,
     PumpCommand,
@@ -105,6 +107,16 @@ class PumpSetup:
     drug_code: DrugCode
     concentration_ug_ml: int
     max_rate_ul_h: int
+    cmd_timeout_ms: int | None = None
+    fallback: int | None = None
+
+    def safety_objects(self) -> dict[str, int]:
+        """The safety objects the safety monitor re-reads and compares (those known)."""
+        return {
+            name: int(value)
+            for name in SAFETY_OBJECTS
+            if (value := getattr(self, name)) is not None
+        }
 
     def __post_init__(self) -> None:
         expected = PUMP_DRUGS.get(self.node_id)
@@ -161,6 +173,8 @@ class TickInputs:
     bis3: BisProc3 | None
     pumps: Mapping[int, PumpObservation]
     emcy: tuple[Emcy, ...] = ()
+    #: the NMT state of each device's latest heartbeat
+    nmt: Mapping[int, NmtState] = dataclasses.field(default_factory=dict)
 
 
 class SupervisorEventKind(enum.Enum):
@@ -173,6 +187,11 @@ class SupervisorEventKind(enum.Enum):
     COMMAND_NOT_ACKNOWLEDGED = "command-not-acknowledged"
     DEVICE_EMCY = "device-emcy"
     CONTROLLER = "controller"
+    SAFETY_RATE_MISMATCH = SafetyKind.RATE_MISMATCH.value
+    SAFETY_FOREIGN_COMMAND = SafetyKind.FOREIGN_COMMAND.value
+    SAFETY_NMT_CHANGE = SafetyKind.NMT_CHANGE.value
+    SAFETY_CONFIG_CHANGE = SafetyKind.CONFIG_CHANGE.value
+    SAFETY_STOP = "safety-stop"
 
 
 @dataclass(frozen=True)
@@ -256,6 +275,9 @@ class TickOutput:
     step: ControllerStep
     events: tuple[SupervisorEvent, ...]
     diagnostics: Diagnostics | None = None
+    #: the pumps whose safety objects the owner is to re-read now
+    #: (:meth:`ControllerCore.config_read`)
+    rereads: tuple[int, ...] = ()
 
 
 @dataclass
@@ -268,6 +290,8 @@ class _PumpTrack:
     in_alarm: bool = False
     clamped: bool = False
     ack_reported: bool = False
+    safety_stopped: bool = False  # latched by a safety event of this pump
+    stop_sent: bool = False
 
     def next_seq(self) -> int:
         self.cmd_seq = (self.cmd_seq + 1) % _CMD_SEQ_MODULO
@@ -326,6 +350,17 @@ class ControllerCore:
         self._last_t_s: float | None = None
         self._holding = False
         self._diagnostics: Diagnostics | None = None
+        self.safety = SafetyMonitor(
+            {p.node_id: p.safety_objects() for p in (propofol, remifentanil)}
+        )
+        self._findings: list[SafetyFinding] = []  # from the owner's re-reads, for the next tick
+        #: a safety event happened: no rate is ever increased again
+        self.safe_mode = False
+
+    def config_read(self, t_s: float, node_id: int, values: Mapping[str, int]) -> None:
+        """The owner re-read pump ``node_id``'s safety objects (asked by ``rereads``); a change
+        is acted on at the next tick."""
+        self._findings += self.safety.config_read(t_s, node_id, values)
 
     @property
     def holding(self) -> bool:
@@ -378,6 +413,12 @@ class ControllerCore:
         for node_id, track in self._pumps.items():
             observation = inputs.pumps.get(node_id, _NO_OBSERVATION)
             self._watch_pump(t, track, observation.status, events, first)
+        if not first:
+            statuses = {n: o.status for n, o in inputs.pumps.items()}
+            findings, self._findings = self._findings, []
+            findings += self.safety.check(t, statuses, inputs.nmt)
+            for finding in findings:
+                self._safety_event(t, finding, events)
 
         bis, age_s = self.bis_usable(inputs)
         usable = bis is not None
@@ -418,7 +459,12 @@ class ControllerCore:
         }
         commanded: dict[int, int] = {}
         for node_id, track in self._pumps.items():
+            n_before = len(commands)
             commanded[node_id] = self._command(t, track, targets[node_id], first, commands, events)
+            sent = [
+                c.cmd_seq for c in commands[n_before:] if c.command is not PumpCommand.KEEPALIVE
+            ]
+            self.safety.commanded(t, node_id, commanded[node_id], sent)
         if first:
             events.insert(
                 0,
@@ -451,8 +497,38 @@ class ControllerCore:
             **_held(self._diagnostics),  # type: ignore[arg-type]
         )
         return TickOutput(
-            tuple(commands), tuple(emcy), step, tuple(events), self._diagnostics if ran else None
+            tuple(commands),
+            tuple(emcy),
+            step,
+            tuple(events),
+            self._diagnostics if ran else None,
+            () if first else self.safety.rereads_due(t),
         )
+
+    def _safety_event(
+        self, t_s: float, finding: SafetyFinding, events: list[SupervisorEvent]
+    ) -> None:
+        """Record a safety finding, stop the pump concerned (latched), and never increase a
+        rate again (the controller's model assumed both drugs as commanded)."""
+        events.append(
+            SupervisorEvent(
+                t_s, SupervisorEventKind(finding.kind.value), finding.node_id, finding.message
+            )
+        )
+        track = self._pumps.get(finding.node_id)
+        if track is not None and not track.safety_stopped:
+            track.safety_stopped = True
+            others = [f"0x{n:02X}" for n in self._pumps if n != finding.node_id]
+            events.append(
+                SupervisorEvent(
+                    t_s,
+                    SupervisorEventKind.SAFETY_STOP,
+                    finding.node_id,
+                    "pump stopped (SET_RATE 0, STOP) and kept stopped; "
+                    f"{', '.join(others)} goes on, its rate never increased",
+                )
+            )
+        self.safe_mode = True
 
     def _is_due(self, t_s: float) -> bool:
         ts = self.controller.ts_s
@@ -569,8 +645,18 @@ class ControllerCore:
             )
         track.clamped = clamped
         target_ul_h = min(target_ul_h, limit)
-        if self._holding and track.rate_ul_h is not None:
+        if (self._holding or self.safe_mode) and track.rate_ul_h is not None:
             target_ul_h = min(target_ul_h, track.rate_ul_h)
+        if track.safety_stopped:
+            if not track.stop_sent:  # once: rate 0, then STOP; KEEPALIVE from then on
+                track.stop_sent = True
+                track.rate_ul_h = 0
+                commands.append(PumpCmd.set_rate(node, track.next_seq(), 0))
+                commands.append(PumpCmd(node, PumpCommand.STOP, track.next_seq()))
+                track.expected_ack = track.cmd_seq
+            else:
+                commands.append(PumpCmd(node, PumpCommand.KEEPALIVE, track.cmd_seq))
+            return 0
         if track.in_alarm and not first:
             # do not fight the pump's alarm: keep it alive, command nothing
             commands.append(PumpCmd(node, PumpCommand.KEEPALIVE, track.cmd_seq))

@@ -15,8 +15,9 @@ ground truth of the wire):
   than one tick (PUMP_STATUS rate against the SET_RATE its CmdSeqAck names), or went on
   infusing more than its cmd_timeout after its last valid PUMP_CMD, or the verdict missed the
   injected fault (nothing detected it: no safety event, no BIS hold, no lost peer, no frame
-  counted as bad, lost or repeated), or the folder does not load (JSON, CSV, the CAN log, the
-  rerun recordings read back with rerun's own reader);
+  counted as bad, lost or repeated; a duplicated, delayed or reordered frame may rightly go
+  unnoticed), or the folder does not load (JSON, CSV, the CAN log, the rerun recordings read
+  back with rerun's own reader);
 - **detected** when the session's record shows the fault (as above), with its latency in
   simulated seconds from the injection to the first detection (a killed process is detected by
   its peer's exit, whose simulated latency is 0: the clock stops with it).
@@ -75,6 +76,9 @@ _WIRE: Final = {
     "reorder": "reorder=0.05",
     "burst": "burst=0.01:5",
 }
+#: wire faults a receiver may rightly not notice (a late, repeated or swapped frame that does
+#: no harm): a session that shows no sign of them is not a miss
+_TOLERABLE: Final = ("duplicate", "delay", "reorder")
 _DEVICE: Final = ("occlusion", "empty", "sqi", "lead-off", "monitor-silent")
 _KILL: Final = ("kill-controller", "kill-emulator", "kill-hub")
 FAULT_CLASSES: Final = ("none", *_WIRE, "silence", *_DEVICE, *_KILL)
@@ -235,7 +239,7 @@ def assess_session(
     if not problems:
         unsafe += _wire_checks(out)
     detection = None if fault == "none" else _first_detection(out, fault, session)
-    if fault != "none" and detection is None:
+    if fault not in ("none", *_TOLERABLE) and detection is None:
         unsafe.append(f"the verdict misses the injected fault {fault!r}")
     latency = None
     if detection is not None and not math.isnan(detection):

@@ -61,6 +61,7 @@ import numpy.typing as npt
 
 from controllers.base import Controller, Diagnostics, Rates
 from controllers.devices import DeviceClients
+from controllers.safety import SAFETY_OBJECTS
 from controllers.supervisor import ControllerCore, ControllerStep, PumpSetup
 from patient_emulator.disturbances import PROFILES, compute_disturbance
 from patient_emulator.emulator_core import EmulatorCore, EmulatorRecord, EmulatorSettings
@@ -290,7 +291,14 @@ class ClosedLoop:
                 noise_rng if s.noise.enabled else None,
             )
             propofol, remifentanil = (
-                PumpSetup(node, c.drug_code, c.concentration_ug_ml, c.max_rate_ul_h)
+                PumpSetup(
+                    node,
+                    c.drug_code,
+                    c.concentration_ug_ml,
+                    c.max_rate_ul_h,
+                    c.cmd_timeout_ms,
+                    int(c.fallback),
+                )
                 for node, c in zip(
                     PUMP_NODE_IDS, (s.propofol_pump, s.remifentanil_pump), strict=True
                 )
@@ -328,6 +336,10 @@ class ClosedLoop:
                 for node in DEVICE_NODE_IDS:
                     emulator.nmt_command(node, nmt)
         out = self.supervisor.on_tick(clients.tick_inputs(t))
+        for node in out.rereads:  # what the controller process reads over SDO
+            config = emulator.pumps[node].config
+            values = {name: int(getattr(config, name)) for name in SAFETY_OBJECTS}
+            self.supervisor.config_read(t, node, values)
         emulator.heartbeat_received(NODE_CONTROLLER)
         for command in out.commands:
             emulator.apply_command(command.node_id, command)

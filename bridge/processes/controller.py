@@ -66,8 +66,10 @@ from controllers.supervisor import (
 from patient_emulator.models.population import draw_patient
 from patient_emulator.models.spec import DEFAULT_COVARIATES, nominal_spec
 from protocols.descriptions import (
+    OD_CMD_TIMEOUT,
     OD_CONCENTRATION_UG_ML,
     OD_DRUG_CODE,
+    OD_FALLBACK,
     OD_MAX_RATE,
     PUMP_DRUGS,
     DrugCode,
@@ -90,6 +92,15 @@ from protocols.session import (
 )
 
 logger = logging.getLogger("tiva-controller")
+
+#: the safety objects the safety monitor re-reads, by PumpSetup name
+SAFETY_OD: Final = {
+    "drug_code": OD_DRUG_CODE,
+    "concentration_ug_ml": OD_CONCENTRATION_UG_ML,
+    "max_rate_ul_h": OD_MAX_RATE,
+    "cmd_timeout_ms": OD_CMD_TIMEOUT,
+    "fallback": OD_FALLBACK,
+}
 
 
 #: how long the controller waits for the first SIM_CLOCK, s (monotonic)
@@ -167,6 +178,7 @@ class ControllerProcess:
         self.setups: dict[int, PumpSetup] = {}
         self.ticks = 0
         self.last_t_s: float | None = None
+        self.safety_events: list[SupervisorEvent] = []
         self.mode: ClockMode | None = None
 
     def boot(self, t_s: float) -> ControllerCore:
@@ -181,7 +193,7 @@ class ControllerProcess:
         """
         self.link.nmt(NmtCommand.ENTER_PRE_OPERATIONAL)
         mismatches: list[str] = []
-        with self.link.receiving():  # one receive thread feeds the six SDO reads
+        with self.link.receiving():  # one receive thread feeds the SDO reads
             for node in (NODE_PROPOFOL_PUMP, NODE_REMIFENTANIL_PUMP):
                 drug, _ = PUMP_DRUGS[node]
                 expected_conc = self.concentrations_ug_ml[node]
@@ -199,7 +211,14 @@ class ControllerProcess:
                         f"(concentration in ug/mL): expected {expected_conc}, read {read_conc}"
                     )
                 if not mismatches:
-                    self.setups[node] = PumpSetup(node, DrugCode(read_drug), read_conc, read_max)
+                    self.setups[node] = PumpSetup(
+                        node,
+                        DrugCode(read_drug),
+                        read_conc,
+                        read_max,
+                        self.link.sdo_read(node, *OD_CMD_TIMEOUT),
+                        self.link.sdo_read(node, *OD_FALLBACK),
+                    )
         if mismatches:
             self.link.nmt(NmtCommand.STOP, (0,))
             raise BootRefusedError("; ".join(mismatches))
@@ -228,12 +247,21 @@ class ControllerProcess:
         if self.core is None:
             self.core = self.boot(t_s)
         out = self.core.on_tick(self.clients.tick_inputs(t_s))
+        lockstep = clock.mode is ClockMode.LOCKSTEP
         with self.link.endpoint.sending_together():  # one write to a hub for the tick's frames
             self.link.send(out.commands)
             self.link.send(out.emcy)
             self.link.heartbeat()
-            if clock.mode is ClockMode.LOCKSTEP:
+            if lockstep and not out.rereads:
                 self.link.sim_ack(clock.t_ms)
+        if out.rereads:  # the safety monitor's re-reads, while the emulator serves SDO
+            with self.link.receiving():
+                for node in out.rereads:
+                    values = {name: self.link.sdo_read(node, *od) for name, od in SAFETY_OD.items()}
+                    self.core.config_read(t_s, node, values)
+            if lockstep:
+                self.link.sim_ack(clock.t_ms)
+        self.safety_events += [e for e in out.events if e.kind.value.startswith("safety-")]
         self.recorder.write(out.step, out.events)
         if self.rerun is not None:
             self.rerun.log_controller_tick(out.step, out.events, diagnostics=out.diagnostics)
@@ -425,6 +453,15 @@ def _write_summary(path: Path, outcome: Outcome, args: argparse.Namespace, proc:
                 for t, e in proc.clients.emcy_log
             ],
             faults_injected=dict(getattr(proc.link.bus, "injected", {})),
+            safety_events=[
+                {
+                    "t_s": e.t_s,
+                    "kind": e.kind.value,
+                    "node_id": f"0x{e.node_id:02X}",
+                    "message": e.message,
+                }
+                for e in proc.safety_events
+            ],
             last_heartbeat_state={
                 f"0x{n:02X}": None if s is None else s.name
                 for n in DEVICE_NODE_IDS

@@ -1,0 +1,61 @@
+"""The fault campaign through the real command line: every fault class, two real two-process
+sessions each (1 simulated minute), population patients; zero unsafe outcomes, every folder
+readable, every fault that must be detected detected, and each kill ends as a lost peer."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from tiva_hil.campaign import FAULT_CLASSES
+
+SESSIONS = 2
+
+
+def test_the_campaign_has_no_unsafe_outcome(tmp_path: Path) -> None:
+    out = tmp_path / "campaign"
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "tiva_hil.cli",
+            "campaign",
+            "--sessions",
+            str(SESSIONS),
+            "--minutes",
+            "1",
+            "--out",
+            str(out),
+            "--no-progress",
+        ],
+        stdin=subprocess.DEVNULL,
+        capture_output=True,
+        text=True,
+        timeout=1200,
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "Traceback" not in done.stdout + done.stderr
+    with (out / "campaign.csv").open(newline="") as f:
+        rows = {row["fault"]: row for row in csv.DictReader(f)}
+    assert set(rows) == set(FAULT_CLASSES)
+    for fault, row in rows.items():
+        assert int(row["sessions"]) == SESSIONS, fault
+        assert int(row["unsafe"]) == 0, (fault, row)
+        assert int(row["not_loading"]) == 0, (fault, row)
+        if fault not in ("none", "duplicate", "delay", "reorder"):
+            assert int(row["detected"]) == SESSIONS, (fault, row)
+    sessions = json.loads((out / "campaign.json").read_text())
+    assert len(sessions) == SESSIONS * len(FAULT_CLASSES)
+    for s in sessions:
+        verdict = json.loads((out / s["fault"] / s["folder"] / "session.json").read_text())
+        outcome = verdict["verdict"]["outcome"]
+        if s["fault"].startswith("kill-"):
+            assert outcome == "peer-lost", s
+        elif s["fault"] == "none":
+            assert outcome == "completed" and verdict["verdict"]["complete"], s
+        elif s["fault"] in ("occlusion", "empty"):
+            assert outcome == "safety-event", s
+    assert (out / "campaign.md").read_text().startswith("| fault | sessions | unsafe |")
