@@ -15,15 +15,19 @@ Rules (``protocols/PROTOCOL.md``, "Safety monitor of the controller"):
   sends BOLUS.
 - **Command sequence.** The pump's CmdSeqAck must be a CmdSeq the controller sent to it (or 0
   before its first command): any other value means that someone else's command was accepted.
-- **NMT state.** After the boot, the heartbeat of every pump must say Operational; any other
-  state is a finding (once per change), and the pump's safety objects are re-read.
+- **NMT state.** After the boot, the heartbeat of every pump must say Operational (after a
+  safety stop: Pre-operational); any other state is a finding (once per change), and the
+  pump's safety objects are re-read.
 - **Safety objects.** Drug code, concentration, maximum rate, cmd_timeout and fallback policy
   are re-read after any NMT state change of the pump and every :data:`REREAD_PERIOD_S`; a
   value that differs from the one read at boot is a finding.
 
-A finding is a safety event. The controller's supervisor then stops the pump concerned
-(SET_RATE 0 and STOP) and keeps it stopped, and never increases the other pump's rate again
-(its model assumed both drugs as commanded); it goes on supervising both.
+A finding is a safety event. The controller's supervisor then stops the pump concerned: NMT
+Enter pre-operational (which stops an infusion at once, and which no E2E counter can block,
+so it works even when a second sender has taken over the pump's PUMP_CMD stream), then
+SET_RATE 0 and STOP; it keeps it there (a pump seen Operational again is sent back), never
+increases the other pump's rate again (its model assumed both drugs as commanded), and goes on
+supervising both.
 """
 
 from __future__ import annotations
@@ -86,6 +90,7 @@ class _Pump:
         self.rates: deque[tuple[float, int]] = deque()  # (t_s, rate in force from t_s), uL/h
         self.sent: deque[int] = deque([0], maxlen=_SENT_MEMORY)
         self.nmt: NmtState | None = None
+        self.expected_nmt = NmtState.OPERATIONAL
         self.last_read_t_s: float | None = None
         self.reread_pending = False
         self.reported: set[SafetyKind] = set()
@@ -150,7 +155,7 @@ class SafetyMonitor:
                 findings += self._check_status(t_s, pump, status)
             state = nmt.get(node)
             if state is not None and state != pump.nmt:
-                if state is not NmtState.OPERATIONAL and pump.nmt is not None:
+                if state is not pump.expected_nmt and pump.nmt is not None:
                     findings.append(
                         self._finding(
                             t_s,
@@ -163,6 +168,10 @@ class SafetyMonitor:
                 pump.reread_pending = pump.nmt is not None
                 pump.nmt = state
         return [f for f in findings if f is not None]
+
+    def expect_nmt(self, node_id: int, state: NmtState) -> None:
+        """The controller itself put pump ``node_id`` in ``state`` (its safety stop)."""
+        self._pumps[node_id].expected_nmt = state
 
     def _check_status(self, t_s: float, pump: _Pump, status: PumpStatus) -> list[SafetyFinding]:
         findings: list[SafetyFinding | None] = []

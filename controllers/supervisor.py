@@ -49,6 +49,7 @@ from protocols.frames import (
     BisProc3,
     Emcy,
     EmcyCode,
+    NmtCommand,
     NmtState,
     PumpAlarm,
     PumpCmd,
@@ -278,6 +279,8 @@ class TickOutput:
     #: the pumps whose safety objects the owner is to re-read now
     #: (:meth:`ControllerCore.config_read`)
     rereads: tuple[int, ...] = ()
+    #: NMT commands to send now, before the PUMP_CMD frames: (command, node id)
+    nmt: tuple[tuple[NmtCommand, int], ...] = ()
 
 
 @dataclass
@@ -413,12 +416,13 @@ class ControllerCore:
         for node_id, track in self._pumps.items():
             observation = inputs.pumps.get(node_id, _NO_OBSERVATION)
             self._watch_pump(t, track, observation.status, events, first)
+        nmt: list[tuple[NmtCommand, int]] = []
         if not first:
             statuses = {n: o.status for n, o in inputs.pumps.items()}
             findings, self._findings = self._findings, []
             findings += self.safety.check(t, statuses, inputs.nmt)
             for finding in findings:
-                self._safety_event(t, finding, events)
+                self._safety_event(t, finding, events, nmt)
 
         bis, age_s = self.bis_usable(inputs)
         usable = bis is not None
@@ -503,10 +507,15 @@ class ControllerCore:
             tuple(events),
             self._diagnostics if ran else None,
             () if first else self.safety.rereads_due(t),
+            tuple(nmt),
         )
 
     def _safety_event(
-        self, t_s: float, finding: SafetyFinding, events: list[SupervisorEvent]
+        self,
+        t_s: float,
+        finding: SafetyFinding,
+        events: list[SupervisorEvent],
+        nmt: list[tuple[NmtCommand, int]],
     ) -> None:
         """Record a safety finding, stop the pump concerned (latched), and never increase a
         rate again (the controller's model assumed both drugs as commanded)."""
@@ -516,6 +525,9 @@ class ControllerCore:
             )
         )
         track = self._pumps.get(finding.node_id)
+        if track is not None:  # stopped at once by NMT, whoever holds its PUMP_CMD stream
+            nmt.append((NmtCommand.ENTER_PRE_OPERATIONAL, finding.node_id))
+            self.safety.expect_nmt(finding.node_id, NmtState.PRE_OPERATIONAL)
         if track is not None and not track.safety_stopped:
             track.safety_stopped = True
             others = [f"0x{n:02X}" for n in self._pumps if n != finding.node_id]
@@ -524,7 +536,7 @@ class ControllerCore:
                     t_s,
                     SupervisorEventKind.SAFETY_STOP,
                     finding.node_id,
-                    "pump stopped (SET_RATE 0, STOP) and kept stopped; "
+                    "pump stopped (NMT pre-operational, SET_RATE 0, STOP) and kept stopped; "
                     f"{', '.join(others)} goes on, its rate never increased",
                 )
             )

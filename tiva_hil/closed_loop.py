@@ -340,6 +340,8 @@ class ClosedLoop:
             config = emulator.pumps[node].config
             values = {name: int(getattr(config, name)) for name in SAFETY_OBJECTS}
             self.supervisor.config_read(t, node, values)
+        for nmt, node in out.nmt:  # on the bus they act on arrival, before the ACK's commands
+            emulator.nmt_command(node, nmt)
         emulator.heartbeat_received(NODE_CONTROLLER)
         for command in out.commands:
             emulator.apply_command(command.node_id, command)

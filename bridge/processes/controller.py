@@ -249,6 +249,8 @@ class ControllerProcess:
         out = self.core.on_tick(self.clients.tick_inputs(t_s))
         lockstep = clock.mode is ClockMode.LOCKSTEP
         with self.link.endpoint.sending_together():  # one write to a hub for the tick's frames
+            for command, node in out.nmt:  # the safety stop, before any PUMP_CMD
+                self.link.nmt(command, (node,))
             self.link.send(out.commands)
             self.link.send(out.emcy)
             self.link.heartbeat()

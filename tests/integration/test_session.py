@@ -10,6 +10,7 @@ they run; the TT metric is recomputed from the emulator's record.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import itertools
 import json
 import os
@@ -30,7 +31,7 @@ from bridge.processes.hub import HubProcess
 from controllers.registry import make_controller
 from patient_emulator.models.spec import DEFAULT_COVARIATES, nominal_spec
 from protocols.descriptions import load_dbc
-from protocols.frames import Emcy, Nmt, NmtCommand, SimClock
+from protocols.frames import Emcy, Nmt, NmtCommand, PumpCmd, SimClock
 from protocols.session import ControllerExit
 from tiva_hil.closed_loop import LoopSettings, run_closed_loop
 
@@ -495,3 +496,53 @@ def test_killing_the_hub_is_a_lost_peer_without_tracebacks(tmp_path: Path) -> No
         assert session["children"][name]["exit_code"] == 1, session["children"][name]
         assert session["children"][name]["signals_sent"] == []
     assert_complete_folder(out)
+
+
+def test_a_second_sender_that_takes_over_a_pump_is_stopped(tmp_path: Path, hub: HubProcess) -> None:
+    """A third node on the bus takes over the propofol pump's PUMP_CMD stream (its counter one
+    ahead of the controller's, so the controller's frames become repeats) and drives it at
+    its maximum. The controller's safety monitor sees the rate and the CmdSeqAck it never
+    sent, and stops the pump with NMT (which no counter can block) within two ticks."""
+    out = tmp_path / "session"
+    start_at_ms = 30_000
+    stop = threading.Event()
+    sent: list[float] = []
+
+    def rogue() -> None:
+        with open_bus("remote", hub.url) as bus:
+            t_ms = 0
+            while not stop.is_set():
+                msg = bus.recv(0.1)
+                if msg is None:
+                    continue
+                if msg.arbitration_id == 0x010:
+                    t_ms = SimClock.decode(0x010, msg.data).t_ms
+                elif msg.arbitration_id == 0x221 and t_ms >= start_at_ms and len(sent) < 60:
+                    theirs = PumpCmd.decode(0x221, msg.data)
+                    mine = PumpCmd.set_rate(0x21, (theirs.cmd_seq + 100) % 256, 1_200_000)
+                    data = dataclasses.replace(mine, counter=(theirs.counter + 1) % 15).encode()
+                    bus.send(can.Message(arbitration_id=0x221, data=data, is_extended_id=False))
+                    sent.append(t_ms / 1000)
+
+    thread = threading.Thread(target=rogue, daemon=True)
+    thread.start()
+    try:
+        process = start_session(out, minutes=2.0, interface="remote", channel=hub.url)
+        assert finish(process) == 1
+    finally:
+        stop.set()
+        thread.join(5.0)
+    assert sent, "the rogue never sent"
+    verdict = session_json(out)["verdict"]
+    assert verdict["outcome"] == "safety-event", verdict
+    kinds = {(e["node_id"], e["kind"]) for e in verdict["safety_events"]}
+    assert ("0x21", "safety-foreign-command") in kinds or ("0x21", "safety-rate-mismatch") in kinds
+    emulator = rows(out / "emulator" / "emulator.csv")
+    at_max = [float(r["t_s"]) for r in emulator if int(r["propofol_rate_ul_h"]) == 1_200_000]
+    takeover = [t for t in at_max if t >= start_at_ms / 1000]
+    assert takeover, "the pump never followed the rogue: the attack did not happen"
+    # the safety stop: at most two ticks at the rogue's rate, then no infusion to the end
+    assert takeover[-1] - takeover[0] <= 2.0, takeover
+    after = [r for r in emulator if float(r["t_s"]) > takeover[-1]]
+    assert after and all(int(r["propofol_rate_ul_h"]) == 0 for r in after)
+    assert all(r["propofol_nmt"] == "PRE_OPERATIONAL" for r in after[1:])
