@@ -102,7 +102,8 @@ APPLICATION_ID: Final = "tiva-hil"
 SIM_TIMELINE: Final = "sim_time"
 #: wall time, a timestamp timeline (epoch once, then the monotonic clock)
 WALL_TIMELINE: Final = "wall_time"
-#: buffered scalars are sent every this many steps (and on flush and close) ...
+#: buffered scalars are sent, and their writing to the file started, every this many steps
+#: (and on flush and close) ...
 DEFAULT_FLUSH_EVERY_STEPS: Final = 100
 #: ... or when this much wall time (s) has passed since the last send
 DEFAULT_FLUSH_INTERVAL_S: Final = 1.0
@@ -797,6 +798,9 @@ class SessionRecorder:
             or time.monotonic_ns() - self._last_send_ns >= self._flush_interval_ns
         ):
             self._send_buffers()
+            # start writing what rerun batches now (not waited for): what reached the file
+            # survives a kill of the process, which has no chance to write a footer
+            self._stream.flush(timeout_sec=0)
 
     def _send_buffers(self) -> None:
         """One ``send_columns`` per entity; the time columns are built once for every entity

@@ -86,6 +86,7 @@ from protocols.session import (
     SESSION_FILE,
 )
 from tiva_hil.metrics import induction_metrics
+from tiva_hil.recovery import recover_recordings
 from tiva_hil.session_plot import plot_session
 from tiva_hil.verdict import Outcome, Verdict, session_verdict
 
@@ -622,13 +623,21 @@ def run_session(config: SessionConfig, argv: Sequence[str] | None = None) -> Ses
         tuple(g.result() for g in gateways),
     )
     exit_codes = {c.name: c.exit_code for c in result.children}
+    killed = [
+        name
+        for name in (CONTROLLER_DIR, EMULATOR_DIR)
+        if (code := exit_codes.get(name)) is not None and code < 0
+    ]
+    recovered = recover_recordings(out, killed) if killed else {}
     bus_lost = None if recorder is None or recorder.error is None else str(recorder.error)
     verdict = session_verdict(
         out, config.minutes * 60.0, exit_codes, interrupted, error, bus_lost=bus_lost
     )
-    injected = {}
+    injected: dict[str, Any] = {}
     if killer is not None:
         injected["kill"] = {"target": killer.target, "at_s": killer.killed_at_s}
+    if recovered:
+        injected["recovered_recording_rows"] = recovered
     result = dataclasses.replace(result, verdict=verdict, injected=injected)
     _write_session_files(config, result, choice, hub, argv, started_utc, started)
     return result

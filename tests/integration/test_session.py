@@ -546,3 +546,38 @@ def test_a_second_sender_that_takes_over_a_pump_is_stopped(tmp_path: Path, hub: 
     after = [r for r in emulator if float(r["t_s"]) > takeover[-1]]
     assert after and all(int(r["propofol_rate_ul_h"]) == 0 for r in after)
     assert all(r["propofol_nmt"] == "PRE_OPERATIONAL" for r in after[1:])
+
+
+@pytest.mark.parametrize("victim", ["controller", "emulator"])
+def test_a_killed_process_loses_at_most_two_ticks_of_its_recording(
+    tmp_path: Path, victim: str
+) -> None:
+    """kill -9 in lockstep: the process's CSV and, through the session's recovery, its rerun
+    recording (its own .rrd and the recovered one, the same recording) hold every tick up to at
+    most 2 s of simulated time before the last tick it was part of on the bus."""
+    from tests.unit._rrd_read import read_recording
+
+    out = tmp_path / "session"
+    process = start_session(out, minutes=60.0)
+    pids = wait_for_rows(out, 200, process)
+    os.kill(pids[victim], signal.SIGKILL)
+    assert finish(process) == 1
+    clocks = [
+        SimClock.decode(0x010, m.data).t_s for m in bus_messages(out) if m.arbitration_id == 0x010
+    ]
+    last_tick_s = max(clocks)  # the emulator's last SIM_CLOCK
+    csv_file = (
+        "controller/controller_steps.csv" if victim == "controller" else "emulator/emulator.csv"
+    )
+    csv_last = max(float(r["t_s"]) for r in rows(out / csv_file))
+    assert last_tick_s - csv_last <= 2.0, (last_tick_s, csv_last)
+    session = session_json(out)
+    assert victim in session["injected"]["recovered_recording_rows"]  # the recovery ran
+    sim_s: list[float] = []
+    for name in (f"{victim}.rrd", f"{victim}-recovered.rrd"):
+        if not (out / name).exists():  # nothing was missing from the process's own file
+            continue
+        for column in read_recording(out / name).values():
+            sim_s += [t / 1e9 for t in column.sim_ns]
+    assert last_tick_s - max(sim_s) <= 2.0, (last_tick_s, max(sim_s))
+    assert max(sim_s) >= csv_last  # the recording holds what the CSV holds
