@@ -30,6 +30,7 @@ and the wall time.
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import csv
 import json
 import math
@@ -283,6 +284,15 @@ def _config(
     return SessionConfig(**base)
 
 
+def _one_session(
+    fault: str, folder: Path, seed: int, index: int, minutes: float, at_s: float
+) -> SessionAssessment:
+    started = time.monotonic()
+    run_session(_config(fault, folder, seed, index, minutes, at_s), ["campaign"])
+    wall_s = time.monotonic() - started
+    return assess_session(folder, fault, None if fault == "none" else at_s, wall_s)
+
+
 def run_campaign(
     out: Path,
     sessions: int,
@@ -290,34 +300,49 @@ def run_campaign(
     seed: int = 1,
     minutes: float = 2.0,
     progress: bool = True,
+    jobs: int = 1,
 ) -> list[SessionAssessment]:
-    """``sessions`` sessions of each fault class into ``out/<class>/<i>``, assessed; writes
-    ``campaign.csv``, ``campaign.md`` and ``campaign.json`` in ``out``."""
+    """``sessions`` sessions of each fault class into ``out/<class>/<i>``, assessed, ``jobs``
+    at a time (each in its own process, with its own hub); writes ``campaign.csv``,
+    ``campaign.md`` and ``campaign.json`` in ``out``."""
     from tqdm import tqdm
 
     faults = list(faults)
     out.mkdir(parents=True, exist_ok=True)
     rng = random.Random(seed)
     duration_s = minutes * 60.0
-    results: list[SessionAssessment] = []
+    plan = [
+        (
+            fault,
+            out / fault / f"{i:03d}",
+            seed,
+            i,
+            minutes,
+            float(round(rng.uniform(0.25, 0.75) * duration_s)),
+        )
+        for fault in faults
+        for i in range(sessions)
+    ]
     bar = tqdm(
-        total=sessions * len(faults),
+        total=len(plan),
         desc="campaign",
         unit="session",
         disable=None if progress else True,
         file=sys.stderr,
     )
     with bar:
-        for fault in faults:
-            for i in range(sessions):
-                at_s = float(round(rng.uniform(0.25, 0.75) * duration_s))
-                folder = out / fault / f"{i:03d}"
-                started = time.monotonic()
-                run_session(_config(fault, folder, seed, i, minutes, at_s), ["campaign"])
-                wall_s = time.monotonic() - started
-                injected = None if fault == "none" else at_s
-                results.append(assess_session(folder, fault, injected, wall_s))
+        if jobs <= 1:
+            results = []
+            for args in plan:
+                results.append(_one_session(*args))
                 bar.update()
+        else:  # the session installs signal handlers: each runs in a process's main thread
+            with concurrent.futures.ProcessPoolExecutor(jobs) as pool:
+                futures = [pool.submit(_one_session, *args) for args in plan]
+                for future in concurrent.futures.as_completed(futures):
+                    future.result()
+                    bar.update()
+                results = [f.result() for f in futures]
     _write_tables(out, results, faults)
     return results
 
@@ -378,6 +403,7 @@ def register(sub: Any) -> None:
     )
     p.add_argument("--seed", type=int, default=1, help="population and fault seed (%(default)s)")
     p.add_argument("--minutes", type=float, default=2.0, help="per session (%(default)s)")
+    p.add_argument("--jobs", type=int, default=1, help="sessions at a time (%(default)s)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="campaign folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_main)
@@ -396,7 +422,7 @@ def _main(args: argparse.Namespace) -> int:
         return 2
     started = time.monotonic()
     results = run_campaign(
-        args.out, args.sessions, faults, args.seed, args.minutes, not args.no_progress
+        args.out, args.sessions, faults, args.seed, args.minutes, not args.no_progress, args.jobs
     )
     print((args.out / "campaign.md").read_text(encoding="utf-8"), end="")
     unsafe = [r for r in results if r.unsafe]
