@@ -43,6 +43,7 @@ import random
 import socket
 import struct
 import subprocess
+import sys
 import threading
 import time
 import uuid
@@ -709,6 +710,15 @@ class _HubServer(RemoteServer):  # type: ignore[misc]
         finally:
             with self._connections_lock:
                 self._connections.discard(request)
+
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        """A client that goes away (killed, its connection reset) is an expected end: one log
+        line, not socketserver's traceback on stderr; anything else keeps the traceback."""
+        error = sys.exc_info()[1]
+        if isinstance(error, OSError | WebsocketClosed):
+            logger.info("hub: client %s:%s gone: %s", *client_address[:2], error)
+            return
+        super().handle_error(request, client_address)
 
     @property
     def connection_count(self) -> int:

@@ -306,6 +306,9 @@ class RecordingOptions:
         comes first: a live viewer lags at most about this much behind a real-time session.
     batched
         Buffer scalars and send them as columns (True), or log each at once (False).
+    write_through
+        At each send, start rerun's writing of what it has batched (not waited for), so that
+        what a killed process had sent is in its file (True, the default).
     """
 
     write_file: bool = True
@@ -313,6 +316,7 @@ class RecordingOptions:
     flush_every_steps: int = DEFAULT_FLUSH_EVERY_STEPS
     flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S
     batched: bool = True
+    write_through: bool = True
 
     def __post_init__(self) -> None:
         if not self.write_file and self.connect_url is None:
@@ -798,9 +802,10 @@ class SessionRecorder:
             or time.monotonic_ns() - self._last_send_ns >= self._flush_interval_ns
         ):
             self._send_buffers()
-            # start writing what rerun batches now (not waited for): what reached the file
-            # survives a kill of the process, which has no chance to write a footer
-            self._stream.flush(timeout_sec=0)
+            if self.options.write_through:
+                # start writing what rerun batches now (not waited for): what reached the file
+                # survives a kill of the process, which has no chance to write a footer
+                self._stream.flush(timeout_sec=0)
 
     def _send_buffers(self) -> None:
         """One ``send_columns`` per entity; the time columns are built once for every entity

@@ -613,7 +613,7 @@ def run_session(config: SessionConfig, argv: Sequence[str] | None = None) -> Ses
             interrupted = True
         except (RuntimeError, OSError, ValueError, can.CanError) as exc:
             error = str(exc) if isinstance(exc, RuntimeError) else f"{type(exc).__name__}: {exc}"
-            logger.error("session: %s", error)
+            logger.info("session: %s", error)  # the caller reports it
     result = SessionResult(
         out,
         None if controller is None else controller.result(),

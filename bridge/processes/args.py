@@ -10,7 +10,7 @@ from typing import TypeVar
 
 from controllers.registry import check_controller_name
 from patient_emulator.models.pk import Covariates
-from patient_emulator.models.spec import parse_patient
+from patient_emulator.models.spec import nominal_spec, parse_patient
 
 T = TypeVar("T")
 
@@ -58,7 +58,15 @@ def checked(check: Callable[[str], T]) -> Callable[[str], T]:
     return parse
 
 
-#: ``AGE,HEIGHT,WEIGHT,SEX`` (years, cm, kg, M or F)
-patient: Callable[[str], Covariates] = checked(parse_patient)
+def _modelled_patient(text: str) -> Covariates:
+    """``AGE,HEIGHT,WEIGHT,SEX`` that the default covariate models accept (their validity
+    ranges: a patient out of them is refused here, naming the covariate and the range)."""
+    covariates = parse_patient(text)
+    nominal_spec(covariates)
+    return covariates
+
+
+#: ``AGE,HEIGHT,WEIGHT,SEX`` (years, cm, kg, M or F), within the models' validity ranges
+patient: Callable[[str], Covariates] = checked(_modelled_patient)
 #: a built-in controller (pid, nmpc, mmpc) or a user's ``module:factory``
 controller_name: Callable[[str], str] = checked(check_controller_name)

@@ -581,3 +581,184 @@ def test_a_killed_process_loses_at_most_two_ticks_of_its_recording(
             sim_s += [t / 1e9 for t in column.sim_ns]
     assert last_tick_s - max(sim_s) <= 2.0, (last_tick_s, max(sim_s))
     assert max(sim_s) >= csv_last  # the recording holds what the CSV holds
+
+
+def _third_node(hub: HubProcess, at_ms: int, act: Any, stop: threading.Event) -> None:
+    """A third node on the bus: calls ``act(bus, frame)`` for every frame from the clock's
+    ``at_ms`` on (the frame that passed it first included)."""
+    with open_bus("remote", hub.url) as bus:
+        t_ms = 0
+        while not stop.is_set():
+            msg = bus.recv(0.1)
+            if msg is None:
+                continue
+            if msg.arbitration_id == 0x010:
+                t_ms = SimClock.decode(0x010, msg.data).t_ms
+            if t_ms >= at_ms:
+                act(bus, msg)
+
+
+def _with_third_node(out: Path, hub: HubProcess, at_ms: int, act: Any) -> int:
+    stop = threading.Event()
+    thread = threading.Thread(target=_third_node, args=(hub, at_ms, act, stop), daemon=True)
+    thread.start()
+    try:
+        return finish(start_session(out, minutes=1.5, interface="remote", channel=hub.url))
+    finally:
+        stop.set()
+        thread.join(5.0)
+
+
+def test_a_foreign_nmt_stop_of_every_node_is_a_safety_event(
+    tmp_path: Path, hub: HubProcess
+) -> None:
+    out = tmp_path / "session"
+    sent: list[bool] = []
+
+    def stop_all(bus: can.BusABC, msg: can.Message) -> None:
+        if not sent:
+            stop = Nmt(NmtCommand.STOP, 0).encode()
+            bus.send(can.Message(arbitration_id=0, data=stop, is_extended_id=False))
+            sent.append(True)
+
+    assert _with_third_node(out, hub, 40_000, stop_all) == 1
+    verdict = session_json(out)["verdict"]
+    assert verdict["outcome"] == "safety-event", verdict
+    changes = {e["node_id"] for e in verdict["safety_events"] if e["kind"] == "safety-nmt-change"}
+    assert changes == {"0x21", "0x22"}
+    # a stopped pump infuses nothing from then on
+    late = [r for r in rows(out / "emulator" / "emulator.csv") if float(r["t_s"]) > 41.0]
+    assert late and all(int(r["propofol_rate_ul_h"]) == 0 for r in late)
+
+
+def test_one_stray_frame_with_a_valid_crc_leaves_the_pump_in_sync(
+    tmp_path: Path, hub: HubProcess
+) -> None:
+    """One PUMP_CMD for the remifentanil pump with a valid CRC and a counter 7 ahead of the
+    controller's: dropped, and the controller's next frame is accepted (receiver rules 1.1),
+    so no comm-fault and no alarm; the session completes."""
+    out = tmp_path / "session"
+    sent: list[int] = []
+
+    def stray(bus: can.BusABC, msg: can.Message) -> None:
+        if msg.arbitration_id == 0x222 and not sent:
+            theirs = PumpCmd.decode(0x222, msg.data)
+            frame = dataclasses.replace(theirs, counter=(theirs.counter + 7) % 15)
+            bus.send(can.Message(arbitration_id=0x222, data=frame.encode(), is_extended_id=False))
+            sent.append(frame.counter)
+
+    assert _with_third_node(out, hub, 40_000, stray) == 0
+    assert sent
+    verdict = session_json(out)["verdict"]
+    assert verdict["outcome"] == "completed", verdict
+    emulator = rows(out / "emulator" / "emulator.csv")
+    assert all(r["remifentanil_state"] != "ALARM" for r in emulator)
+    summary = json.loads((out / "emulator" / "emulator_summary.json").read_text())
+    assert summary["bad_frames"].get("SEQUENCE") == 1
+    assert "SYNCING" not in summary["bad_frames"]
+    log = (out / "emulator.log").read_text()
+    assert "PUMP_CMD 0x222 dropped: sequence error (E2E)" in log
+
+
+def test_sdo_rewrites_of_the_safety_objects_are_caught(tmp_path: Path, hub: HubProcess) -> None:
+    """A third node puts the propofol pump in pre-operational, rewrites its concentration over
+    SDO (canopen's own client) and starts it again: the controller sees the NMT change, re-reads
+    the safety objects, and stops the pump for good."""
+    import canopen
+
+    from protocols.descriptions import pump_object_dictionary
+
+    out = tmp_path / "session"
+    done: list[str] = []
+
+    def attacker(stop: threading.Event) -> None:  # its own connection: canopen blocks
+        while not stop.is_set():
+            time.sleep(0.05)
+            try:
+                steps = rows(out / "controller" / "controller_steps.csv")
+            except OSError:
+                continue
+            if len(steps) >= 40:
+                break
+        network = canopen.Network()
+        network.connect(interface="remote", channel=hub.url)
+        try:
+            node = network.add_node(0x21, pump_object_dictionary(0x21))
+            node.nmt.state = "PRE-OPERATIONAL"
+            time.sleep(0.2)
+            node.sdo[0x2001].raw = 100_000  # 5 x the propofol concentration
+            node.nmt.state = "OPERATIONAL"
+            done.append("rewritten")
+        finally:
+            network.disconnect()
+
+    stop = threading.Event()
+    thread = threading.Thread(target=attacker, args=(stop,), daemon=True)
+    thread.start()
+    try:
+        code = finish(start_session(out, minutes=1.5, interface="remote", channel=hub.url))
+    finally:
+        stop.set()
+        thread.join(10.0)
+    assert "rewritten" in done
+    assert code == 1
+    verdict = session_json(out)["verdict"]
+    assert verdict["outcome"] == "safety-event", verdict
+    kinds = {(e["node_id"], e["kind"]) for e in verdict["safety_events"]}
+    assert ("0x21", "safety-config-change") in kinds, kinds
+    config = [e for e in verdict["safety_events"] if e["kind"] == "safety-config-change"]
+    assert "concentration_ug_ml 20000 -> 100000" in config[0]["message"]
+    last = rows(out / "emulator" / "emulator.csv")[-1]
+    assert int(last["propofol_rate_ul_h"]) == 0 and last["propofol_nmt"] == "PRE_OPERATIONAL"
+
+
+def test_a_patient_outside_the_models_is_refused_up_front(tmp_path: Path) -> None:
+    done = subprocess.run(
+        [*RUN, "--patient", "500,170,70,M", "--out", str(tmp_path / "s"), "--no-progress"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 2
+    assert "argument --patient: age_yr: 500.0 yr is outside the validity range [18, 90]" in (
+        done.stderr
+    )
+    assert not (tmp_path / "s" / "session.json").exists()  # nothing was started
+
+
+def test_a_controller_that_fails_to_load_is_reported_with_its_own_message(tmp_path: Path) -> None:
+    out = tmp_path / "s"
+    started = time.monotonic()
+    done = subprocess.run(
+        [*RUN, "--controller", "nosuchmodule:make", "--out", str(out), "--no-progress"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert time.monotonic() - started < 60  # not a start-up timeout
+    assert done.returncode == 1
+    cause = "controller: cannot import 'nosuchmodule' of 'nosuchmodule:make'"
+    assert cause in done.stderr
+    assert "no 'READY' line" not in done.stderr + done.stdout
+    verdict = session_json(out)["verdict"]
+    assert verdict["outcome"] == "error" and cause in verdict["cause"]
+
+
+def test_ctrl_c_during_the_start_up_is_an_interrupted_session(tmp_path: Path) -> None:
+    out = tmp_path / "s"
+    process = subprocess.Popen(
+        [*RUN, "--controller", "mmpc", "--out", str(out), "--no-progress"],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.monotonic() + 30
+    while not (out / "controller.log").exists() and time.monotonic() < deadline:
+        time.sleep(0.02)  # the controller is starting (its solver loads)
+    process.send_signal(signal.SIGINT)
+    stdout, stderr = process.communicate(timeout=60)
+    assert process.returncode == 130, stdout + stderr
+    assert "Traceback" not in stdout + stderr
+    assert "no 'READY' line" not in stdout + stderr
+    assert session_json(out)["verdict"]["outcome"] == "interrupted"
