@@ -10,6 +10,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import can
+
+from protocols.descriptions import load_dbc
+from protocols.e2e_p11 import e2e_check
 from tiva_hil.campaign import FAULT_CLASSES
 
 SESSIONS = 2
@@ -59,3 +63,14 @@ def test_the_campaign_has_no_unsafe_outcome(tmp_path: Path) -> None:
         elif s["fault"] in ("occlusion", "empty"):
             assert outcome == "safety-event", s
     assert (out / "campaign.md").read_text().startswith("| fault | sessions | unsafe |")
+    # cantools with our DBC decodes every process frame of every recorded log, faults or not
+    db = load_dbc()
+    known = {m.frame_id for m in db.messages}
+    decoded = 0
+    for s in sessions:
+        for msg in can.LogReader(str(out / s["fault"] / s["folder"] / "bus.log")):
+            # a frame a fault corrupted fails its CRC: receivers drop it, so does this check
+            if msg.arbitration_id in known and e2e_check(msg.data, msg.arbitration_id):
+                db.decode_message(msg.arbitration_id, msg.data)
+                decoded += 1
+    assert decoded > 1000
