@@ -36,9 +36,9 @@ from urllib.parse import urlparse
 
 import can
 from can.util import load_config, load_environment_config, load_file_config
-from can_remote.client import RemoteBus
+from can_remote.client import RemoteBus, RemoteClientProtocol
 from can_remote.websocket import BINARY as _WS_BINARY
-from can_remote.websocket import WebsocketClosed
+from can_remote.websocket import WebSocket, WebsocketClosed
 
 from bridge.hub import (
     DEFAULT_HUB_PORT,
@@ -56,8 +56,12 @@ from bridge.hub import (
     require_loopback,
     sending_together,
 )
+from bridge.hub_auth import HubAuthError, client_headers
 
 logger = logging.getLogger(__name__)
+
+#: python-can-remote's binary sub-protocol (frames as they are, no JSON)
+_WS_BINARY_PROTOCOL = "can.binary+json.v1"
 
 #: SocketCAN channel of the default bus
 DEFAULT_SOCKETCAN_CHANNEL = "vcan0"
@@ -250,14 +254,27 @@ class HubBus(RemoteBus):  # type: ignore[misc]
     def __init__(self, channel: str, owned_hub: Hub | None = None, **config: Any) -> None:
         require_loopback(_remote_host(channel), f"channel (remote host of {channel})")
         self._owned_hub = owned_hub
+        url = channel if "://" in channel else "ws://" + channel
         try:
-            super().__init__(channel, **config)
-        except (OSError, AssertionError, can.CanError) as exc:
+            # RemoteBus's connection, with the proof of the hub's secret (bridge.hub_auth)
+            headers = client_headers(urlparse(url).port or DEFAULT_HUB_PORT)
+            websocket = WebSocket(url, [_WS_BINARY_PROTOCOL, "can.json.v1"], headers=headers)
+            self.remote_protocol = RemoteClientProtocol(config, websocket)
+        except HubAuthError as exc:
             self._is_shutdown = True  # nothing to shut down; keeps BusABC.__del__ quiet
+            raise can.CanInitializationError(
+                f"channel: no hub accepts connections at {channel} for this user ({exc})"
+            ) from exc
+        except (OSError, AssertionError, can.CanError) as exc:
+            self._is_shutdown = True
             raise can.CanInitializationError(
                 f"channel: no hub accepts connections at {channel} ({exc!r}); start one with "
                 "`python -m bridge.processes.hub --port PORT`"
             ) from exc
+        self.socket = websocket.socket
+        self.channel_info = self.remote_protocol.channel_info
+        self.channel = channel
+        can.BusABC.__init__(self, channel)
         self._buffered = buffer_websocket(self.remote_protocol._ws)
 
     recv = can.BusABC.recv

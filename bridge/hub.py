@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import hmac
 import ipaddress
 import logging
 import queue
@@ -47,6 +48,7 @@ import sys
 import threading
 import time
 import uuid
+from collections import Counter
 from collections.abc import Callable, Iterator
 from typing import Any, Self
 from urllib.parse import urlparse
@@ -63,10 +65,11 @@ from can_remote.protocol import (
     IS_FD,
     IS_REMOTE_FRAME,
 )
-from can_remote.server import RemoteServer
+from can_remote.server import ClientRequestHandler, RemoteServer
 from can_remote.websocket import BINARY as _WS_BINARY
 from can_remote.websocket import WebsocketClosed
 
+from bridge.hub_auth import NONCE_HEADER, PROOF_HEADER, create_secret, proof, remove_secret
 from protocols.errors import TivaHilError
 
 logger = logging.getLogger(__name__)
@@ -690,8 +693,55 @@ class _ClientList(list[Any]):
         protocol.bus.shutdown()  # idempotent in python-can
 
 
+class _HubRequestHandler(ClientRequestHandler):  # type: ignore[misc]
+    """python-can-remote's connection handler, serving the bus and nothing else: a request that
+    is not a WebSocket handshake gets 404 (no files are served), a handshake is refused (403)
+    with a browser's ``Origin``, without a valid proof of the hub's secret, or with a nonce
+    seen before (:mod:`bridge.hub_auth`); each refusal is logged and counted."""
+
+    server: _HubServer
+
+    def do_GET(self) -> None:
+        if self.headers.get("Upgrade", "").lower() != "websocket":
+            self._refuse(404, "not a WebSocket handshake", "the hub serves no files")
+            return
+        if self.headers.get("Origin") is not None:
+            self._refuse(403, "a browser origin", repr(self.headers["Origin"]))
+            return
+        nonce = self.headers.get(NONCE_HEADER, "")
+        given = self.headers.get(PROOF_HEADER, "")
+        if not nonce or not hmac.compare_digest(given, proof(self.server.secret, nonce)):
+            self._refuse(403, "no valid proof", "of the hub's secret")
+            return
+        with self.server.auth_lock:
+            replayed = nonce in self.server.nonces
+            self.server.nonces.add(nonce)
+        if replayed:
+            self._refuse(403, "a replayed handshake", "its nonce was seen before")
+            return
+        self.start_websocket()
+
+    def do_HEAD(self) -> None:
+        self._refuse(404, "not a WebSocket handshake", "the hub serves no files")
+
+    def _refuse(self, code: int, why: str, detail: str) -> None:
+        with self.server.auth_lock:
+            self.server.refused[why] += 1
+        logger.warning(
+            "hub: refused %s %s from %s: %s (%s)",
+            self.command,
+            self.path[:80],
+            self.client_address[0],
+            why,
+            detail,
+        )
+        self.close_connection = True
+        self.send_error(code)
+
+
 class _HubServer(RemoteServer):  # type: ignore[misc]
-    """A RemoteServer whose connections can be closed, and whose threads are joined on close."""
+    """A RemoteServer whose connections can be closed, and whose threads are joined on close;
+    its handler admits only clients that know its secret."""
 
     # non-daemon handler threads are tracked by socketserver and joined by server_close()
     daemon_threads = False
@@ -700,7 +750,13 @@ class _HubServer(RemoteServer):  # type: ignore[misc]
         self._connections: set[socket.socket] = set()
         self._connections_lock = threading.Lock()
         super().__init__(host, port, **config)
+        self.RequestHandlerClass = _HubRequestHandler
         self.clients = _ClientList()
+        self.secret = create_secret(self.server_port)
+        self.auth_lock = threading.Lock()
+        self.nonces: set[str] = set()
+        #: refused requests by reason
+        self.refused: Counter[str] = Counter()
 
     def process_request_thread(self, request: socket.socket, client_address: Any) -> None:
         with self._connections_lock:
@@ -778,6 +834,8 @@ class Hub(Startable):
         self._ready_timeout_s = ready_timeout_s
         self._server: _HubServer | None = None
         self._thread: threading.Thread | None = None
+        #: refused requests by reason, once stopped
+        self.refused: dict[str, int] = {}
         #: the hub's private virtual channel (the backend of every client connection)
         self.backend_channel = f"tiva-hil-hub-{uuid.uuid4().hex}"
 
@@ -847,4 +905,6 @@ class Hub(Startable):
         server.server_close()  # joins the handler threads
         if thread is not None:
             thread.join()
-        logger.info("hub: stopped (port %d)", server.server_port)
+        remove_secret(server.server_port)
+        self.refused = dict(server.refused)
+        logger.info("hub: stopped (port %d; refused: %s)", server.server_port, self.refused or 0)

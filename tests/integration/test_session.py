@@ -678,10 +678,11 @@ def test_sdo_rewrites_of_the_safety_objects_are_caught(tmp_path: Path, hub: HubP
                 steps = rows(out / "controller" / "controller_steps.csv")
             except OSError:
                 continue
-            if len(steps) >= 40:
+            if len(steps) >= 30:
                 break
-        network = canopen.Network()
-        network.connect(interface="remote", channel=hub.url)
+        # a node of this user (it knows the hub's secret): what authentication cannot stop
+        network = canopen.Network(open_bus("remote", hub.url))
+        network.notifier = can.Notifier(network.bus, network.listeners, 0.1)
         try:
             node = network.add_node(0x21, pump_object_dictionary(0x21))
             node.nmt.state = "PRE-OPERATIONAL"
@@ -689,6 +690,8 @@ def test_sdo_rewrites_of_the_safety_objects_are_caught(tmp_path: Path, hub: HubP
             node.sdo[0x2001].raw = 100_000  # 5 x the propofol concentration
             node.nmt.state = "OPERATIONAL"
             done.append("rewritten")
+        except Exception as exc:  # shown by the assertion below
+            done.append(f"failed: {exc!r}")
         finally:
             network.disconnect()
 
@@ -696,11 +699,13 @@ def test_sdo_rewrites_of_the_safety_objects_are_caught(tmp_path: Path, hub: HubP
     thread = threading.Thread(target=attacker, args=(stop,), daemon=True)
     thread.start()
     try:
-        code = finish(start_session(out, minutes=1.5, interface="remote", channel=hub.url))
+        # in real time (10 x): a lockstep PID session may end before an SDO transfer does
+        session = start_session(out, minutes=1.5, speed=10.0, interface="remote", channel=hub.url)
+        code = finish(session)
     finally:
         stop.set()
         thread.join(10.0)
-    assert "rewritten" in done
+    assert "rewritten" in done, done
     assert code == 1
     verdict = session_json(out)["verdict"]
     assert verdict["outcome"] == "safety-event", verdict

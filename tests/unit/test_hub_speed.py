@@ -15,6 +15,7 @@ from can_remote.websocket import WebSocket
 
 from bridge.bus import HubBus, open_bus
 from bridge.hub import Hub
+from bridge.hub_auth import client_headers
 from bridge.node import Endpoint
 from protocols.frames import ClockMode, ClockState, Heartbeat, NmtState, SimClock, decode
 
@@ -116,7 +117,7 @@ def test_a_client_that_does_not_read_stalls_nobody() -> None:
 def test_a_json_protocol_client_is_served_too() -> None:
     """python-can-remote's text protocol (can.json.v1), for a client that offers only that."""
     with Hub() as hub, open_bus("remote", hub.url) as binary:
-        websocket = WebSocket(hub.url, ["can.json.v1"])
+        websocket = WebSocket(hub.url, ["can.json.v1"], headers=client_headers(hub.port))
         text = RemoteClientProtocol({}, websocket)
         try:
             assert websocket.protocol == "can.json.v1"

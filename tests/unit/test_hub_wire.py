@@ -33,6 +33,7 @@ from bridge.hub import (
     message_from_binary,
     server_frame,
 )
+from bridge.hub_auth import client_headers
 
 BINARY_PROTOCOL = "can.binary+json.v1"
 JSON_PROTOCOL = "can.json.v1"
@@ -437,7 +438,8 @@ class RawClient:
     given protocols and the bus request with ``config`` (what RemoteBus does)."""
 
     def __init__(self, url: str, protocols: list[str], config: dict[str, Any] | None = None):
-        self.websocket = WebSocket(url, protocols)
+        port = int(url.rsplit(":", 1)[1].strip("/"))
+        self.websocket = WebSocket(url, protocols, headers=client_headers(port))
         self.protocol = RemoteClientProtocol(config or {}, self.websocket)
 
     def recv_message(self) -> can.Message:

@@ -1,0 +1,115 @@
+"""Who may join the embedded hub: a per-hub secret in a file only its user can read.
+
+A hub makes a secret of 256 random bits when it starts and writes it to
+:func:`secret_path` (``hub-<port>.secret`` in a folder of mode 0700, the file of mode 0600); it
+removes the file when it stops. A client of the same user reads it there (it never travels on
+a command line, in the environment or in a log) and proves that it knows it at the WebSocket
+handshake: its request carries a fresh random nonce (:data:`NONCE_HEADER`) and
+HMAC-SHA256(secret, nonce) (:data:`PROOF_HEADER`). The hub refuses, logs and counts a handshake
+without a valid proof, with a nonce it has seen before (a replayed handshake), or with an
+``Origin`` header (browsers send one; our clients do not), and serves nothing but the bus (no
+HTTP files).
+
+The folder is ``$TIVA_HIL_STATE_DIR``, else ``$XDG_RUNTIME_DIR/tiva-hil``, else
+``~/.local/state/tiva-hil``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import os
+import secrets
+import stat
+from pathlib import Path
+from typing import Final
+
+from protocols.errors import TivaHilError
+
+__all__ = [
+    "NONCE_HEADER",
+    "PROOF_HEADER",
+    "HubAuthError",
+    "client_headers",
+    "create_secret",
+    "proof",
+    "read_secret",
+    "remove_secret",
+    "secret_path",
+]
+
+NONCE_HEADER: Final = "X-Tiva-Hil-Nonce"
+PROOF_HEADER: Final = "X-Tiva-Hil-Proof"
+SECRET_BYTES: Final = 32
+
+
+class HubAuthError(TivaHilError, PermissionError):
+    """A secret file that is missing, or that others could read or write (names the file)."""
+
+
+def _folder() -> Path:
+    if "TIVA_HIL_STATE_DIR" in os.environ:
+        return Path(os.environ["TIVA_HIL_STATE_DIR"])
+    if "XDG_RUNTIME_DIR" in os.environ:
+        return Path(os.environ["XDG_RUNTIME_DIR"]) / "tiva-hil"
+    return Path.home() / ".local" / "state" / "tiva-hil"
+
+
+def secret_path(port: int) -> Path:
+    """Where the secret of the hub on ``port`` lives."""
+    return _folder() / f"hub-{port}.secret"
+
+
+def create_secret(port: int) -> bytes:
+    """A new secret for the hub on ``port``, written to :func:`secret_path` (mode 0600)."""
+    folder = _folder()
+    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    if stat.S_IMODE(folder.stat().st_mode) & 0o077:
+        os.chmod(folder, 0o700)
+    secret = secrets.token_bytes(SECRET_BYTES)
+    path = secret_path(port)
+    path.unlink(missing_ok=True)  # a stale file of a hub that was killed
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+    with os.fdopen(fd, "w", encoding="ascii") as f:
+        f.write(secret.hex() + "\n")
+    return secret
+
+
+def read_secret(port: int) -> bytes:
+    """The secret of the hub on ``port``.
+
+    Raises
+    ------
+    HubAuthError
+        No such file (no hub of this user on that port), or a file that others may read or
+        write, or that is not the user's.
+    """
+    path = secret_path(port)
+    try:
+        info = path.lstat()
+    except FileNotFoundError:
+        raise HubAuthError(
+            f"hub secret: {path} does not exist (no hub of this user on port {port})"
+        ) from None
+    if not stat.S_ISREG(info.st_mode) or info.st_uid != os.getuid():
+        raise HubAuthError(f"hub secret: {path} is not a file of this user")
+    if stat.S_IMODE(info.st_mode) & 0o077:
+        raise HubAuthError(
+            f"hub secret: {path} has mode {stat.S_IMODE(info.st_mode):04o}, must be 0600"
+        )
+    return bytes.fromhex(path.read_text(encoding="ascii").strip())
+
+
+def remove_secret(port: int) -> None:
+    secret_path(port).unlink(missing_ok=True)
+
+
+def proof(secret: bytes, nonce: str) -> str:
+    """HMAC-SHA256 of the nonce under the secret, hex."""
+    return hmac.new(secret, nonce.encode("ascii"), hashlib.sha256).hexdigest()
+
+
+def client_headers(port: int) -> dict[str, str]:
+    """The handshake headers of a client of the hub on ``port`` (a fresh nonce each time)."""
+    nonce = secrets.token_hex(16)
+    return {NONCE_HEADER: nonce, PROOF_HEADER: proof(read_secret(port), nonce)}
