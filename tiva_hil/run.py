@@ -31,14 +31,17 @@ import argparse
 import datetime as dt
 import math
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from bridge.bus import add_bus_arguments
+from bridge.faults import FaultSpec
 from bridge.processes import args as cli_args
 from bridge.recording import DEFAULT_CONNECT_URL, check_connect_url
 from controllers.registry import CONTROLLER_NAMES
+from patient_emulator.device_faults import DeviceFault
 from patient_emulator.disturbances import PROFILES
-from tiva_hil.session import SessionConfig, new_session_dir, run_session
+from tiva_hil.session import KILLABLE, SessionConfig, new_session_dir, run_session
 from tiva_hil.verdict import Outcome
 
 #: the controller of the main job: the MMPC (its lockstep session is bit-identical to the
@@ -151,8 +154,55 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="no progress bar (simulated time and BIS, on a terminal only)",
     )
+    faults = p.add_argument_group("fault injection (logged; the verdict says what came of it)")
+    faults.add_argument(
+        "--faults",
+        type=cli_args.checked(_checked(FaultSpec.parse)),
+        metavar="SPEC",
+        help="faults on the frames both processes send, e.g. 'seed=3,drop=0.05,from=30' "
+        "(bridge.faults)",
+    )
+    faults.add_argument(
+        "--device-fault",
+        type=cli_args.checked(_checked(DeviceFault.parse)),
+        action="append",
+        default=[],
+        metavar="KIND@T[:D]",
+        help="a device fault of the emulator, e.g. occlusion@120:20 (repeatable; "
+        "patient_emulator.device_faults)",
+    )
+    faults.add_argument(
+        "--kill",
+        type=cli_args.checked(_kill_arg),
+        metavar="PROCESS@T",
+        help="SIGKILL to the controller, the emulator or the hub at simulation time T s "
+        "(e.g. controller@120)",
+    )
     add_bus_arguments(p)
     p.set_defaults(func=_main)
+
+
+def _checked(parse: Callable[[str], object]) -> Callable[[str], str]:
+    """The text itself (handed on to the child), once ``parse`` accepted it."""
+
+    def check(text: str) -> str:
+        parse(text)
+        return text
+
+    return check
+
+
+def _kill_arg(text: str) -> tuple[str, float]:
+    target, at, when = text.partition("@")
+    if not at or target not in KILLABLE:
+        raise ValueError(f"kill: {text!r} is not PROCESS@T with PROCESS one of {list(KILLABLE)}")
+    try:
+        t_s = float(when)
+    except ValueError:
+        raise ValueError(f"kill: {when!r} is not a simulation time in s") from None
+    if not (math.isfinite(t_s) and t_s >= 0.0):
+        raise ValueError(f"kill: T must be finite and >= 0 s, got {t_s!r}")
+    return target, t_s
 
 
 def _main(args: argparse.Namespace) -> int:
@@ -183,9 +233,14 @@ def _main(args: argparse.Namespace) -> int:
         speed=args.speed,
         progress=not args.no_progress,
         emulator_args=(
-            ("--disturbance", args.disturbance) + (("--noise",) if args.noise else ()) + live
+            ("--disturbance", args.disturbance)
+            + (("--noise",) if args.noise else ())
+            + live
+            + tuple(a for f in args.device_fault for a in ("--device-fault", f))
+            + (("--faults", args.faults) if args.faults else ())
         ),
-        controller_args=live,
+        controller_args=live + (("--faults", args.faults) if args.faults else ()),
+        kill=args.kill,
     )
     print(f"tiva-hil run: {args.controller}, {args.minutes:g} min, session folder {out_dir}")
     result = run_session(config, sys.argv)

@@ -72,3 +72,46 @@ def test_connect_refuses_a_viewer_off_this_machine(
     with pytest.raises(SystemExit):
         _config(monkeypatch, tmp_path, "--connect", "rerun+http://10.0.0.7:9876/proxy")
     assert "host '10.0.0.7'" in capsys.readouterr().err
+
+
+def test_faults_go_to_both_processes_device_faults_to_the_emulator(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    config = _config(
+        monkeypatch,
+        tmp_path,
+        "--faults",
+        "seed=2,drop=0.1",
+        "--device-fault",
+        "occlusion@30:10",
+        "--device-fault",
+        "sqi@50",
+        "--kill",
+        "emulator@45",
+    )
+    assert config.controller_args == ("--faults", "seed=2,drop=0.1")
+    emulator = list(config.emulator_args)
+    assert emulator[emulator.index("--faults") + 1] == "seed=2,drop=0.1"
+    assert [emulator[i + 1] for i, a in enumerate(emulator) if a == "--device-fault"] == [
+        "occlusion@30:10",
+        "sqi@50",
+    ]
+    assert config.kill == ("emulator", 45.0)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--faults", "drop=3"], "probability 3.0 is outside 0..1"),
+        (["--device-fault", "melt@3"], "unknown kind 'melt'"),
+        (["--kill", "bob@20"], "is not PROCESS@T"),
+        (["--kill", "hub@-1"], "T must be finite and >= 0 s"),
+    ],
+)
+def test_bad_faults_are_refused_naming_them(
+    args: list[str], message: str, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["run", "--out", str(tmp_path), *args])
+    assert exit_.value.code == 2
+    assert message in capsys.readouterr().err
