@@ -9,7 +9,7 @@ loop's), on the nodes :meth:`SafetyMonitor.rereads_due` names.
 Rules (``protocols/PROTOCOL.md``, "Safety monitor of the controller"):
 
 - **Rate.** A pump that reports INFUSING must report at most the largest rate the controller
-  had in force over the last :data:`ACK_WINDOW_S` (the pump applies a command when it arrives:
+  had in force over the last :data:`ACK_WINDOW_S` (within :data:`RATE_TOLERANCE`) (the pump applies a command when it arrives:
   at SIM_ACK in lockstep, so the status of tick t shows the command of tick t - 1; the window
   allows one more tick for real time). A pump in BOLUS is always a finding: the controller never
   sends BOLUS.
@@ -61,6 +61,9 @@ SAFETY_OBJECTS: Final = (
     "cmd_timeout_ms",
     "fallback",
 )
+#: how far above the commanded rate a pump may realise it: 0.1 % and 1 uL/h (an emulated pump
+#: realises it exactly; a bridged NE-1000 on its 4-significant-digit grid, within 0.05 %)
+RATE_TOLERANCE: Final = 0.001
 #: CmdSeq values remembered per pump (more than a window's worth of commands)
 _SENT_MEMORY: Final = 16
 _TIME_EPS_S: Final = 1e-9
@@ -182,7 +185,10 @@ class SafetyMonitor:
                     t_s, pump, SafetyKind.RATE_MISMATCH, "BOLUS, never commanded by the controller"
                 )
             )
-        elif status.state is PumpState.INFUSING and status.rate_ul_h > allowed:
+        elif (
+            status.state is PumpState.INFUSING
+            and status.rate_ul_h > allowed * (1.0 + RATE_TOLERANCE) + 1
+        ):
             findings.append(
                 self._finding(
                     t_s,
