@@ -9,11 +9,10 @@ loop's), on the nodes :meth:`SafetyMonitor.rereads_due` names.
 Rules (``protocols/PROTOCOL.md``, "Safety monitor of the controller"):
 
 - **Rate.** A pump that reports INFUSING must report at most the largest rate the controller
-  had in force over the last :data:`ACK_WINDOW_S` (within :data:`RATE_TOLERANCE`) (the pump applies
-  a command when it arrives:
-  at SIM_ACK in lockstep, so the status of tick t shows the command of tick t - 1; the window
-  allows one more tick for real time). A pump in BOLUS is always a finding: the controller never
-  sends BOLUS.
+  had in force over the last :data:`ACK_WINDOW_S`, within :data:`RATE_TOLERANCE` (the pump
+  applies a command when it arrives: at SIM_ACK in lockstep, so the status of tick t shows the
+  command of tick t - 1; the window allows one more tick for real time). A pump in BOLUS is
+  always a finding: the controller never sends BOLUS.
 - **Command sequence.** The pump's CmdSeqAck must be a CmdSeq the controller sent to it (or 0
   before its first command): any other value means that someone else's command was accepted.
 - **NMT state.** After the boot, the heartbeat of every pump must say Operational (after a
