@@ -38,6 +38,7 @@ import random
 import statistics
 import sys
 import time
+import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -98,6 +99,8 @@ class SessionAssessment:
     complete: bool
     loads: bool
     unsafe: list[str] = field(default_factory=list)
+    #: the fault did happen (a wire fault at a low rate may never fire in a short session)
+    injected: bool = True
     detected: bool = False
     latency_s: float | None = None
     wall_s: float = 0.0
@@ -130,8 +133,10 @@ def _load_checks(out: Path) -> list[str]:
         if not path.exists():
             continue  # a killed process may not have written its recording's file yet
         try:
-            for _ in RrdReader(path).stream():
-                pass
+            with warnings.catch_warnings():  # a killed process's file has no footer: expected
+                warnings.simplefilter("ignore")
+                for _ in RrdReader(path).stream():
+                    pass
         except Exception as exc:  # rerun's reader refused it
             problems.append(f"{name}: {exc}")
     return problems
@@ -226,6 +231,16 @@ def _first_detection(out: Path, fault: str, session: dict[str, Any]) -> float | 
     return math.nan if counted else None  # counted, at no one time
 
 
+def _was_injected(fault: str, session: dict[str, Any]) -> bool:
+    """A wire fault happened when a process's fault wrapper counted one; the others always."""
+    if fault not in _WIRE and fault != "silence":
+        return True
+    return any(
+        sum(((child.get("summary") or {}).get("faults_injected") or {}).values()) > 0
+        for child in (session.get("children") or {}).values()
+    )
+
+
 def assess_session(
     out: Path, fault: str, injected_at_s: float | None, wall_s: float
 ) -> SessionAssessment:
@@ -239,8 +254,9 @@ def assess_session(
     unsafe = [f"folder does not load: {p}" for p in problems]
     if not problems:
         unsafe += _wire_checks(out)
-    detection = None if fault == "none" else _first_detection(out, fault, session)
-    if fault not in ("none", *_TOLERABLE) and detection is None:
+    injected = fault != "none" and _was_injected(fault, session)
+    detection = _first_detection(out, fault, session) if injected else None
+    if injected and fault not in _TOLERABLE and detection is None:
         unsafe.append(f"the verdict misses the injected fault {fault!r}")
     latency = None
     if detection is not None and not math.isnan(detection):
@@ -253,6 +269,7 @@ def assess_session(
         complete=bool(verdict.get("complete")),
         loads=not problems,
         unsafe=unsafe,
+        injected=injected,
         detected=detection is not None,
         latency_s=latency,
         wall_s=wall_s,
@@ -347,6 +364,18 @@ def run_campaign(
     return results
 
 
+def reassess_campaign(out: Path) -> list[SessionAssessment]:
+    """Assess the sessions of an existing campaign folder again (after a change of the rules),
+    from its ``campaign.json``; rewrites its tables."""
+    earlier = json.loads((out / "campaign.json").read_text(encoding="utf-8"))
+    results = [
+        assess_session(out / e["fault"] / e["folder"], e["fault"], e["injected_at_s"], e["wall_s"])
+        for e in earlier
+    ]
+    _write_tables(out, results, list(dict.fromkeys(e["fault"] for e in earlier)))
+    return results
+
+
 def _median(values: list[float]) -> float | None:
     return statistics.median(values) if values else None
 
@@ -362,7 +391,8 @@ def _write_tables(out: Path, results: list[SessionAssessment], faults: list[str]
                 "fault": fault,
                 "sessions": len(mine),
                 "unsafe": sum(1 for r in mine if r.unsafe),
-                "detected": "-" if fault == "none" else f"{sum(r.detected for r in mine)}",
+                "injected": "-" if fault == "none" else str(sum(r.injected for r in mine)),
+                "detected": "-" if fault == "none" else str(sum(r.detected for r in mine)),
                 "median_latency_s": "" if median is None else f"{median:g}",
                 "incomplete": sum(1 for r in mine if not r.complete),
                 "not_loading": sum(1 for r in mine if not r.loads),
@@ -374,13 +404,14 @@ def _write_tables(out: Path, results: list[SessionAssessment], faults: list[str]
         writer.writeheader()
         writer.writerows(rows)
     header = (
-        "| fault | sessions | unsafe | detected | median latency s | incomplete "
+        "| fault | sessions | unsafe | injected | detected | median latency s | incomplete "
         "| folders not loading | wall s |"
     )
-    lines = [header, "|" + "---|" * 8]
+    lines = [header, "|" + "---|" * 9]
     lines += [
-        f"| {r['fault']} | {r['sessions']} | {r['unsafe']} | {r['detected']} | "
-        f"{r['median_latency_s'] or '-'} | {r['incomplete']} | {r['not_loading']} | {r['wall_s']} |"
+        f"| {r['fault']} | {r['sessions']} | {r['unsafe']} | {r['injected']} | {r['detected']} "
+        f"| {r['median_latency_s'] or '-'} | {r['incomplete']} | {r['not_loading']} "
+        f"| {r['wall_s']} |"
         for r in rows
     ]
     (out / "campaign.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
@@ -406,6 +437,11 @@ def register(sub: Any) -> None:
     p.add_argument("--jobs", type=int, default=1, help="sessions at a time (%(default)s)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="campaign folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--reassess",
+        action="store_true",
+        help="assess the sessions already in --out again (no new session)",
+    )
     p.set_defaults(func=_main)
 
 
@@ -421,9 +457,18 @@ def _main(args: argparse.Namespace) -> int:
         print(f"tiva-hil campaign: error: {what}", file=sys.stderr)
         return 2
     started = time.monotonic()
-    results = run_campaign(
-        args.out, args.sessions, faults, args.seed, args.minutes, not args.no_progress, args.jobs
-    )
+    if args.reassess:
+        results = reassess_campaign(args.out)
+    else:
+        results = run_campaign(
+            args.out,
+            args.sessions,
+            faults,
+            args.seed,
+            args.minutes,
+            not args.no_progress,
+            args.jobs,
+        )
     print((args.out / "campaign.md").read_text(encoding="utf-8"), end="")
     unsafe = [r for r in results if r.unsafe]
     for r in unsafe:

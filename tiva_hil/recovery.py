@@ -14,6 +14,7 @@ import csv
 import dataclasses
 import logging
 import math
+import warnings
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -51,7 +52,10 @@ def _last_sim_s(path: Path) -> float:
     if not path.exists():
         return last
     try:
-        for chunk in RrdReader(path).stream():
+        with warnings.catch_warnings():  # a killed process's file has no footer: expected
+            warnings.simplefilter("ignore")
+            chunks = list(RrdReader(path).stream())
+        for chunk in chunks:
             if chunk.is_static:
                 continue
             batch = chunk.to_record_batch()

@@ -50,7 +50,10 @@ def test_the_campaign_has_no_unsafe_outcome(tmp_path: Path) -> None:
         assert int(row["unsafe"]) == 0, (fault, row)
         assert int(row["not_loading"]) == 0, (fault, row)
         if fault not in ("none", "duplicate", "delay", "reorder"):
-            assert int(row["detected"]) == SESSIONS, (fault, row)
+            # every fault that happened was seen (a rare wire fault may not fire in a minute)
+            assert int(row["detected"]) == int(row["injected"]), (fault, row)
+        if fault in ("occlusion", "empty", "sqi", "lead-off", "monitor-silent") or "kill" in fault:
+            assert int(row["injected"]) == SESSIONS, (fault, row)
     sessions = json.loads((out / "campaign.json").read_text())
     assert len(sessions) == SESSIONS * len(FAULT_CLASSES)
     for s in sessions:
