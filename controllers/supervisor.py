@@ -193,6 +193,8 @@ class SupervisorEventKind(enum.Enum):
     SAFETY_NMT_CHANGE = SafetyKind.NMT_CHANGE.value
     SAFETY_CONFIG_CHANGE = SafetyKind.CONFIG_CHANGE.value
     SAFETY_STOP = "safety-stop"
+    #: the safety objects could not be re-read (no answer, a confused transfer): tried again
+    REREAD_FAILED = "reread-failed"
 
 
 @dataclass(frozen=True)

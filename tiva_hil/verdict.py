@@ -167,16 +167,15 @@ def session_verdict(
             return verdict(Outcome.PEER_LOST, killed)
     if c_code == ControllerExit.PEER_LOST:
         return verdict(Outcome.PEER_LOST, f"controller: {controller.get('reason', 'peer lost')}")
+    if c_code not in (0, None):  # the controller failed first: the emulator's loss follows
+        reason = controller.get("reason") or "no summary"
+        return verdict(Outcome.ERROR, f"{CONTROLLER_DIR} exited with code {c_code}: {reason}")
     if e_code == EmulatorExit.CONTROLLER_LOST:
         reason = emulator.get("reason") or "controller heartbeat lost"
         return verdict(Outcome.PEER_LOST, f"emulator: {reason}")
-    for name, code, summary in (
-        (CONTROLLER_DIR, c_code, controller),
-        (EMULATOR_DIR, e_code, emulator),
-    ):
-        if code != 0:
-            reason = summary.get("reason") or summary.get("exit_reason") or "no summary"
-            return verdict(Outcome.ERROR, f"{name} exited with code {code}: {reason}")
+    if e_code != 0:
+        reason = emulator.get("reason") or emulator.get("exit_reason") or "no summary"
+        return verdict(Outcome.ERROR, f"{EMULATOR_DIR} exited with code {e_code}: {reason}")
     failed = [(n, c) for n, c in exit_codes.items() if c not in (0, None)]
     if failed:
         return verdict(Outcome.ERROR, f"{failed[0][0]} exited with code {failed[0][1]}")

@@ -256,17 +256,25 @@ class ControllerProcess:
             self.link.heartbeat()
             if lockstep and not out.rereads:
                 self.link.sim_ack(clock.t_ms)
+        events = list(out.events)
         if out.rereads:  # the safety monitor's re-reads, while the emulator serves SDO
             with self.link.receiving():
                 for node in out.rereads:
-                    values = {name: self.link.sdo_read(node, *od) for name, od in SAFETY_OD.items()}
+                    try:
+                        values = {n: self.link.sdo_read(node, *od) for n, od in SAFETY_OD.items()}
+                    except SdoReadError as exc:  # e.g. a repeated SDO frame: tried next tick
+                        logger.warning("t = %g s: safety re-read failed: %s", t_s, exc)
+                        events.append(
+                            SupervisorEvent(t_s, SupervisorEventKind.REREAD_FAILED, node, str(exc))
+                        )
+                        continue
                     self.core.config_read(t_s, node, values)
             if lockstep:
                 self.link.sim_ack(clock.t_ms)
-        self.safety_events += [e for e in out.events if e.kind.value.startswith("safety-")]
-        self.recorder.write(out.step, out.events)
+        self.safety_events += [e for e in events if e.kind.value.startswith("safety-")]
+        self.recorder.write(out.step, events)
         if self.rerun is not None:
-            self.rerun.log_controller_tick(out.step, out.events, diagnostics=out.diagnostics)
+            self.rerun.log_controller_tick(out.step, events, diagnostics=out.diagnostics)
         self.ticks += 1
         self.last_t_s = t_s
 
