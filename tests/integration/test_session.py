@@ -370,6 +370,8 @@ def test_killing_the_controller_is_detected_by_the_emulator(tmp_path: Path) -> N
     # the pumps' deadman stopped the infusion
     last = rows(out / "emulator" / "emulator.csv")[-1]
     assert int(last["propofol_rate_ul_h"]) == 0 and int(last["remifentanil_rate_ul_h"]) == 0
+    # a client that dies is an expected end for the hub: one line, no traceback
+    assert "Traceback" not in (out / "hub.log").read_text()
 
 
 def test_ctrl_c_stops_the_session_cleanly(tmp_path: Path) -> None:
