@@ -112,6 +112,8 @@ SUMMARY_FILES: Final = {
 }
 #: how the emulator's devices reach the bus
 VIA: Final = ("can", "serial")
+#: python-can interfaces whose bus exists inside one process only
+IN_PROCESS_INTERFACES: Final = ("virtual",)
 #: the processes ``SessionConfig.kill`` may kill -9 at a simulation time
 KILLABLE: Final = ("controller", "emulator", "hub")
 GATEWAY_MODULE: Final = "bridge.processes.gateway"
@@ -562,6 +564,12 @@ def run_session(config: SessionConfig, argv: Sequence[str] | None = None) -> Ses
     with contextlib.ExitStack() as stack, _Interrupt() as interrupt:
         try:
             choice = resolve_bus(config.interface, config.channel, bitrate=config.bitrate)
+            if choice.interface in IN_PROCESS_INTERFACES:
+                raise ValueError(
+                    f"interface: {choice.interface!r} ({choice.reason}) lives inside one process "
+                    "and cannot join the session's processes; use no interface (the embedded "
+                    "hub), 'remote' with a hub, or 'socketcan'"
+                )
             if choice.embedded_hub:
                 hub = stack.enter_context(HubProcess(port=0, log_path=out / "hub.log"))
                 bus_log = open_bus("remote", hub.url)

@@ -769,3 +769,19 @@ def test_ctrl_c_during_the_start_up_is_an_interrupted_session(tmp_path: Path) ->
     assert "Traceback" not in stdout + stderr
     assert "no 'READY' line" not in stdout + stderr
     assert session_json(out)["verdict"]["outcome"] == "interrupted"
+
+
+def test_an_in_process_interface_is_refused_at_once(tmp_path: Path) -> None:
+    out = tmp_path / "s"
+    started = time.monotonic()
+    done = subprocess.run(
+        [*RUN, "--controller", "pid", "--out", str(out), "--no-progress"],
+        env={**os.environ, "CAN_INTERFACE": "virtual"},
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert time.monotonic() - started < 20  # not a 30-s wait for a clock that cannot come
+    assert done.returncode == 1
+    assert "interface: 'virtual'" in done.stderr and "lives inside one process" in done.stderr
+    assert session_json(out)["verdict"]["outcome"] == "error"
