@@ -4,9 +4,10 @@ Both processes of a session (the patient emulator and the controller) log into t
 recording: application id :data:`APPLICATION_ID` and a recording id derived from the session
 folder (:func:`session_recording_id`), so the viewer merges ``emulator.rrd`` and
 ``controller.rrd`` into one recording. Each process writes its own file in the session folder
-(:data:`RRD_FILE_NAMES`), streams live to a viewer over rerun's gRPC sink (``--connect URL``,
-loopback addresses only), or both (:class:`RecordingOptions`). ``tiva-hil replay`` writes a
-third file with its own recording id: the session as rebuilt from the CAN log.
+(:data:`protocols.session.RRD_FILES`), streams live to a viewer over rerun's gRPC sink
+(``--connect URL``, loopback addresses only), or both (:class:`RecordingOptions`).
+``tiva-hil replay`` writes a third file with its own recording id: the session as rebuilt from
+the CAN log.
 
 Timelines: :data:`SIM_TIMELINE` (simulation time, a duration) and :data:`WALL_TIMELINE` (wall
 time, a timestamp: the epoch read once when the recorder opens, advanced by the monotonic clock,
@@ -81,7 +82,6 @@ __all__ = [
     "DEFAULT_CONNECT_URL",
     "DEFAULT_FLUSH_EVERY_STEPS",
     "DEFAULT_FLUSH_INTERVAL_S",
-    "RRD_FILE_NAMES",
     "SIM_TIMELINE",
     "WALL_TIMELINE",
     "Paths",
@@ -113,9 +113,7 @@ DEFAULT_CONNECT_URL: Final = "rerun+http://127.0.0.1:9876/proxy"
 BIS_TARGET_BAND: Final = (40.0, 60.0)
 
 Side = Literal["emulator", "controller", "replay"]
-#: the file each process writes in the session folder
-RRD_FILE_NAMES: Final = RRD_FILES
-_SIDES: Final = tuple(RRD_FILE_NAMES)
+_SIDES: Final = tuple(RRD_FILES)
 _TEXT_LEVELS: Final = ("TRACE", "DEBUG", "INFO", "WARN", "ERROR", "CRITICAL")
 #: namespace of the recording ids derived from session folders (a fixed, arbitrary UUID)
 _NAMESPACE: Final = uuid.UUID("5d0c7a4e-3b1f-4c55-9a57-0e8b2f6a9c31")
@@ -602,7 +600,7 @@ class SessionRecorder:
         Override the recording id (default: :func:`session_recording_id` of the folder, and
         for the replay one derived from ``path``).
     path
-        Override the file path (default ``session_dir / RRD_FILE_NAMES[side]``).
+        Override the file path (default ``session_dir / RRD_FILES[side]``).
 
     Examples
     --------
@@ -626,7 +624,7 @@ class SessionRecorder:
         self.session_dir = Path(session_dir)
         self.path: Path | None = None
         if self.options.write_file:
-            self.path = Path(path) if path is not None else self.session_dir / RRD_FILE_NAMES[side]
+            self.path = Path(path) if path is not None else self.session_dir / RRD_FILES[side]
             self.path.parent.mkdir(parents=True, exist_ok=True)
         if recording_id is None:
             recording_id = (

@@ -80,7 +80,6 @@ __all__ = [
     "EMULATOR_DIR",
     "EMULATOR_SUMMARY_FILE",
     "FIGURE_FILE",
-    "HUB_READY",
     "METRICS_FILE",
     "PROCESSES_FILE",
     "READY",
@@ -97,10 +96,9 @@ __all__ = [
 
 #: the simulation tick, s (one tick is 1 s of simulation time)
 TICK_S: Final = 1.0
-#: the line a child prints on stdout once it can take part in the session
+#: the line a child prints on stdout once it can take part in the session (the hub: ``READY
+#: <port>``)
 READY: Final = "READY"
-#: the first token of the hub's line: ``READY <port>``
-HUB_READY: Final = READY
 
 #: every frame of the session, candump ``.log`` format
 BUS_LOG: Final = "bus.log"

@@ -582,15 +582,15 @@ def run_session(config: SessionConfig, argv: Sequence[str] | None = None) -> Ses
             if config.progress:
                 listeners.append(stack.enter_context(SessionProgress(config)))
             if config.kill is not None:
+                target, at_s = config.kill
 
-                def pid() -> int | None:
-                    target = config.kill[0] if config.kill else ""
+                def pid() -> int | None:  # the children start after the listener
                     if target == "hub":
                         return None if hub is None else hub.pid
-                    child = {"controller": controller, "emulator": emulator}[target]
+                    child = controller if target == "controller" else emulator
                     return None if child is None else child.process.pid
 
-                killer = _KillAt(config.kill[0], config.kill[1], pid)
+                killer = _KillAt(target, at_s, pid)
                 listeners.append(killer)
             recorder = _BusRecorder(bus_log, listeners)
             stack.callback(recorder.stop)

@@ -19,13 +19,13 @@ import subprocess
 import sys
 from pathlib import Path
 
-from bridge.recording import RRD_FILE_NAMES
+from protocols.session import RRD_FILES
 
 __all__ = ["has_display", "register", "session_files", "viewer_command"]
 
 
 def session_files(session_dir: Path) -> list[Path]:
-    """The session's ``.rrd`` files: the known ones in :data:`RRD_FILE_NAMES` order, then any
+    """The session's ``.rrd`` files: the known ones in :data:`RRD_FILES` order, then any
     other, by name.
 
     Raises
@@ -36,7 +36,7 @@ def session_files(session_dir: Path) -> list[Path]:
     session_dir = Path(session_dir)
     if not session_dir.is_dir():
         raise FileNotFoundError(f"SESSION: {str(session_dir)!r} is not a folder")
-    order = {name: i for i, name in enumerate(RRD_FILE_NAMES.values())}
+    order = {name: i for i, name in enumerate(RRD_FILES.values())}
     files = sorted(session_dir.glob("*.rrd"), key=lambda p: (order.get(p.name, len(order)), p.name))
     if not files:
         raise FileNotFoundError(f"SESSION: {str(session_dir)!r} holds no .rrd file")

@@ -27,7 +27,7 @@ from bridge.hub import (
     hub_url,
     wait_until_accepting,
 )
-from protocols.session import HUB_READY
+from protocols.session import READY
 
 logger = logging.getLogger(__name__)
 
@@ -119,7 +119,7 @@ class HubProcess(Startable):
         ready, _, _ = select.select([process.stdout], [], [], self._ready_timeout_s)
         line = process.stdout.readline() if ready else ""
         fields = line.split()
-        if len(fields) == 2 and fields[0] == HUB_READY and fields[1].isdigit():
+        if len(fields) == 2 and fields[0] == READY and fields[1].isdigit():
             return int(fields[1])
         if line == "" and ready:  # end of file: the child is exiting
             with contextlib.suppress(subprocess.TimeoutExpired):
@@ -131,7 +131,7 @@ class HubProcess(Startable):
                 f"{self._log_path or 'stderr'})"
             )
         raise HubStartError(
-            f"hub process: no {HUB_READY!r} line within {self._ready_timeout_s} s (got {line!r})"
+            f"hub process: no {READY!r} line within {self._ready_timeout_s} s (got {line!r})"
         )
 
     def stop(self) -> None:
@@ -180,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
         print(exc, file=sys.stderr)
         return 1
     try:
-        print(f"{HUB_READY} {hub.port}", flush=True)
+        print(f"{READY} {hub.port}", flush=True)
         while not stop.wait(0.2):
             if args.parent_pid is not None and os.getppid() != args.parent_pid:
                 logger.warning("hub: parent %d is gone, stopping", args.parent_pid)

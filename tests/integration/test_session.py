@@ -507,33 +507,17 @@ def test_a_second_sender_that_takes_over_a_pump_is_stopped(tmp_path: Path, hub: 
     sent, and stops the pump with NMT (which no counter can block) within two ticks."""
     out = tmp_path / "session"
     start_at_ms = 30_000
-    stop = threading.Event()
     sent: list[float] = []
 
-    def rogue() -> None:
-        with open_bus("remote", hub.url) as bus:
-            t_ms = 0
-            while not stop.is_set():
-                msg = bus.recv(0.1)
-                if msg is None:
-                    continue
-                if msg.arbitration_id == 0x010:
-                    t_ms = SimClock.decode(0x010, msg.data).t_ms
-                elif msg.arbitration_id == 0x221 and t_ms >= start_at_ms and len(sent) < 60:
-                    theirs = PumpCmd.decode(0x221, msg.data)
-                    mine = PumpCmd.set_rate(0x21, (theirs.cmd_seq + 100) % 256, 1_200_000)
-                    data = dataclasses.replace(mine, counter=(theirs.counter + 1) % 15).encode()
-                    bus.send(can.Message(arbitration_id=0x221, data=data, is_extended_id=False))
-                    sent.append(t_ms / 1000)
+    def take_over(bus: can.BusABC, msg: can.Message) -> None:
+        if msg.arbitration_id == 0x221 and len(sent) < 60:
+            theirs = PumpCmd.decode(0x221, msg.data)
+            mine = PumpCmd.set_rate(0x21, (theirs.cmd_seq + 100) % 256, 1_200_000)
+            data = dataclasses.replace(mine, counter=(theirs.counter + 1) % 15).encode()
+            bus.send(can.Message(arbitration_id=0x221, data=data, is_extended_id=False))
+            sent.append(msg.timestamp)
 
-    thread = threading.Thread(target=rogue, daemon=True)
-    thread.start()
-    try:
-        process = start_session(out, minutes=2.0, interface="remote", channel=hub.url)
-        assert finish(process) == 1
-    finally:
-        stop.set()
-        thread.join(5.0)
+    assert _with_third_node(out, hub, start_at_ms, take_over, minutes=2.0) == 1
     assert sent, "the rogue never sent"
     verdict = session_json(out)["verdict"]
     assert verdict["outcome"] == "safety-event", verdict
@@ -600,12 +584,13 @@ def _third_node(hub: HubProcess, at_ms: int, act: Any, stop: threading.Event) ->
                 act(bus, msg)
 
 
-def _with_third_node(out: Path, hub: HubProcess, at_ms: int, act: Any) -> int:
+def _with_third_node(out: Path, hub: HubProcess, at_ms: int, act: Any, minutes: float = 1.5) -> int:
+    """The exit code of a session on ``hub`` while :func:`_third_node` acts on it."""
     stop = threading.Event()
     thread = threading.Thread(target=_third_node, args=(hub, at_ms, act, stop), daemon=True)
     thread.start()
     try:
-        return finish(start_session(out, minutes=1.5, interface="remote", channel=hub.url))
+        return finish(start_session(out, minutes=minutes, interface="remote", channel=hub.url))
     finally:
         stop.set()
         thread.join(5.0)
