@@ -371,7 +371,8 @@ def open_bus(interface: str | None = None, channel: str | None = None, **kwargs:
         python-can interface and channel; ``None`` = from the environment, files or default.
     **kwargs
         Further bus arguments, e.g. ``bitrate`` (bit/s), ``receive_own_messages``,
-        ``can_filters``; ``None`` values count as not given.
+        ``can_filters``; ``None`` values count as not given. ``fd=True`` (the secure profile,
+        :mod:`bridge.secure_bus`) opens a hardware interface (SocketCAN) for CAN FD frames.
 
     Raises
     ------
@@ -380,6 +381,7 @@ def open_bus(interface: str | None = None, channel: str | None = None, **kwargs:
     bridge.hub.NonLoopbackHostError
         For a configuration that would send traffic off this machine.
     """
+    fd = bool(kwargs.pop("fd", False))
     choice = resolve_bus(interface, channel, **kwargs)
     logger.info(
         "CAN bus: interface %s, channel %s (%s)",
@@ -392,6 +394,8 @@ def open_bus(interface: str | None = None, channel: str | None = None, **kwargs:
     if choice.interface == _REMOTE:
         assert choice.channel is not None
         return HubBus(choice.channel, **choice.kwargs)
+    if fd:  # the hub carries CAN FD frames as they are; a hardware interface must be told
+        return can.Bus(interface=choice.interface, channel=choice.channel, fd=True, **choice.kwargs)
     return can.Bus(interface=choice.interface, channel=choice.channel, **choice.kwargs)
 
 
@@ -437,5 +441,7 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def open_bus_from_args(args: argparse.Namespace, **kwargs: Any) -> can.BusABC:
-    """:func:`open_bus` with the options added by :func:`add_bus_arguments`."""
-    return open_bus(args.interface, args.channel, bitrate=args.bitrate, **kwargs)
+    """:func:`open_bus` with the options added by :func:`add_bus_arguments` (CAN FD under the
+    secure profile of :func:`bridge.secure_bus.add_secure_arguments`)."""
+    fd = getattr(args, "can_profile", None) == "secure"
+    return open_bus(args.interface, args.channel, bitrate=args.bitrate, fd=fd, **kwargs)

@@ -34,8 +34,11 @@ __all__ = [
     "create_secret",
     "proof",
     "read_secret",
+    "read_secret_file",
     "remove_secret",
     "secret_path",
+    "state_folder",
+    "write_secret_file",
 ]
 
 NONCE_HEADER: Final = "X-Tiva-Hil-Nonce"
@@ -47,7 +50,8 @@ class HubAuthError(TivaHilError, PermissionError):
     """A secret file that is missing, or that others could read or write (names the file)."""
 
 
-def _folder() -> Path:
+def state_folder() -> Path:
+    """The folder of this user's secret files (see the module docstring)."""
     if "TIVA_HIL_STATE_DIR" in os.environ:
         return Path(os.environ["TIVA_HIL_STATE_DIR"])
     if "XDG_RUNTIME_DIR" in os.environ:
@@ -57,47 +61,62 @@ def _folder() -> Path:
 
 def secret_path(port: int) -> Path:
     """Where the secret of the hub on ``port`` lives."""
-    return _folder() / f"hub-{port}.secret"
+    return state_folder() / f"hub-{port}.secret"
 
 
 def create_secret(port: int) -> bytes:
     """A new secret for the hub on ``port``, written to :func:`secret_path` (mode 0600)."""
-    folder = _folder()
-    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
-    if stat.S_IMODE(folder.stat().st_mode) & 0o077:
-        os.chmod(folder, 0o700)
     secret = secrets.token_bytes(SECRET_BYTES)
-    path = secret_path(port)
-    path.unlink(missing_ok=True)  # a stale file of a hub that was killed
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
-    with os.fdopen(fd, "w", encoding="ascii") as f:
-        f.write(secret.hex() + "\n")
+    write_secret_file(secret_path(port), secret)
     return secret
 
 
-def read_secret(port: int) -> bytes:
-    """The secret of the hub on ``port``.
+def write_secret_file(path: Path, secret: bytes) -> None:
+    """Write ``secret`` (hex) to a new file ``path`` of mode 0600, its folder made 0700 if it
+    is new; a stale file there is replaced."""
+    folder = path.parent
+    if not folder.exists():
+        folder.mkdir(mode=0o700, parents=True)
+    elif folder == state_folder() and stat.S_IMODE(folder.stat().st_mode) & 0o077:
+        os.chmod(folder, 0o700)
+    path.unlink(missing_ok=True)  # a stale file of a process that was killed
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+    with os.fdopen(fd, "w", encoding="ascii") as f:
+        f.write(secret.hex() + "\n")
+
+
+def read_secret_file(path: Path, what: str, missing: str = "") -> bytes:
+    """The secret in file ``path`` (hex, as :func:`write_secret_file` writes it).
 
     Raises
     ------
     HubAuthError
-        No such file (no hub of this user on that port), or a file that others may read or
-        write, or that is not the user's.
+        No such file (``missing`` says what that means), a file that others may read or write
+        or that is not the user's, or one that holds no hex secret; the message names ``what``
+        and the file.
     """
-    path = secret_path(port)
     try:
         info = path.lstat()
     except FileNotFoundError:
-        raise HubAuthError(
-            f"hub secret: {path} does not exist (no hub of this user on port {port})"
-        ) from None
+        raise HubAuthError(f"{what}: {path} does not exist{missing}") from None
     if not stat.S_ISREG(info.st_mode) or info.st_uid != os.getuid():
-        raise HubAuthError(f"hub secret: {path} is not a file of this user")
+        raise HubAuthError(f"{what}: {path} is not a file of this user")
     if stat.S_IMODE(info.st_mode) & 0o077:
         raise HubAuthError(
-            f"hub secret: {path} has mode {stat.S_IMODE(info.st_mode):04o}, must be 0600"
+            f"{what}: {path} has mode {stat.S_IMODE(info.st_mode):04o}, must be 0600"
         )
-    return bytes.fromhex(path.read_text(encoding="ascii").strip())
+    try:
+        return bytes.fromhex(path.read_text(encoding="ascii").strip())
+    except (ValueError, UnicodeDecodeError):
+        raise HubAuthError(f"{what}: {path} does not hold a hex secret") from None
+
+
+def read_secret(port: int) -> bytes:
+    """The secret of the hub on ``port`` (:func:`read_secret_file`: no such file means no hub
+    of this user on that port)."""
+    return read_secret_file(
+        secret_path(port), "hub secret", f" (no hub of this user on port {port})"
+    )
 
 
 def remove_secret(port: int) -> None:

@@ -187,6 +187,8 @@ class EmcyCode(enum.IntEnum):
     OCCLUSION = 0xFF04  #: pump: occlusion, infusion stopped
     HOLD_EXPIRED = 0xFF05  #: pump: hold_max expired in a comm-fault, infusion stopped
     BIS_INVALID_OR_STALE = 0xFF10  #: controller holds its rates (PROTOCOL.md 5)
+    #: secure profile: frames refused by authentication (PROTOCOL.md 9.4; rate-limited)
+    SECURITY_REFUSED = 0xFF20
 
 
 class ErrorRegister(enum.IntFlag):

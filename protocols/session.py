@@ -72,6 +72,7 @@ from protocols.ids import NODE_BIS_MONITOR
 
 __all__ = [
     "BUS_LOG",
+    "BUS_WIRE_LOG",
     "CONTROLLER_DIR",
     "CONTROLLER_EVENTS_FILE",
     "CONTROLLER_STEPS_FILE",
@@ -86,6 +87,7 @@ __all__ = [
     "RRD_FILES",
     "SERIAL_FACES_FILE",
     "SESSION_FILE",
+    "SESSION_KEY_FILE",
     "TICK_S",
     "ControllerExit",
     "EmulatorExit",
@@ -102,6 +104,10 @@ READY: Final = "READY"
 
 #: every frame of the session, candump ``.log`` format
 BUS_LOG: Final = "bus.log"
+#: the wire as it is under the secure profile (secured CAN FD frames, refused ones included)
+BUS_WIRE_LOG: Final = "bus_wire.log"
+#: the session's key of the secure profile (mode 0600)
+SESSION_KEY_FILE: Final = "secoc.key"
 #: the induction metrics of the session
 METRICS_FILE: Final = "metrics.json"
 #: command line, configuration, versions, bus, the children's exit codes and reasons

@@ -16,6 +16,7 @@ SUBCOMMAND_MODULES: tuple[str, ...] = (
     "tiva_hil.view",
     "tiva_hil.replay",
     "tiva_hil.campaign",
+    "tiva_hil.keygen",
 )
 
 

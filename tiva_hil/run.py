@@ -22,7 +22,8 @@ monitor on ptys, each bridged onto the bus by a ``tiva-bridge`` process), in rea
 The session's verdict (:mod:`tiva_hil.verdict`: completed, interrupted, safety event, peer lost
 or error, and its cause in words) is printed and written to ``session.json``; the exit code is
 its :attr:`~tiva_hil.verdict.Outcome.exit_code`: 0 for a completed session, 130 on Ctrl-C, 3 a
-safety event, 4 a peer lost, 1 an error.
+safety event, 4 a peer lost, 5 a security event (frames refused by the secure profile), 1 an
+error.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ from bridge.bus import add_bus_arguments
 from bridge.faults import FaultSpec
 from bridge.processes import args as cli_args
 from bridge.recording import DEFAULT_CONNECT_URL, check_connect_url
+from bridge.secure_bus import CLASSIC, SECURE
 from controllers.registry import CONTROLLER_NAMES
 from patient_emulator.device_faults import DeviceFault
 from patient_emulator.disturbances import PROFILES
@@ -179,6 +181,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "(e.g. controller@120)",
     )
     add_bus_arguments(p)
+    secure = p.add_argument_group("secure profile (PROTOCOL.md section 9)")
+    secure.add_argument(
+        "--can-profile",
+        choices=(SECURE, CLASSIC),
+        default=SECURE,
+        help="secure (default: CAN FD, every frame authenticated with the session's key) or "
+        "classic (CAN 2.0, no authentication: any sender on the bus can command the pumps)",
+    )
+    secure.add_argument(
+        "--key-file",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="the secure profile's key, a 0600 file (`tiva-hil keygen`); default: a new key "
+        "for the session, in its folder (secoc.key, 0600)",
+    )
     p.set_defaults(func=_main)
 
 
@@ -241,6 +259,8 @@ def _main(args: argparse.Namespace) -> int:
         ),
         controller_args=live + (("--faults", args.faults) if args.faults else ()),
         kill=args.kill,
+        can_profile=args.can_profile,
+        key_file=args.key_file,
     )
     print(f"tiva-hil run: {args.controller}, {args.minutes:g} min, session folder {out_dir}")
     result = run_session(config, sys.argv)

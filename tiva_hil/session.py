@@ -64,6 +64,7 @@ import can
 from bridge.bus import BusChoice, open_bus, resolve_bus
 from bridge.hub import bus_environment
 from bridge.processes.hub import HubProcess
+from bridge.secure_bus import CLASSIC, SECURE, SecureBus, create_key_file, read_key_file
 from controllers.registry import controller_label
 from patient_emulator.models.pk import Covariates
 from patient_emulator.models.spec import DEFAULT_COVARIATES
@@ -72,6 +73,7 @@ from protocols.frames import BisProc1, SimClock
 from protocols.ids import COB_BIS_PROC1, COB_SIM_CLOCK
 from protocols.session import (
     BUS_LOG,
+    BUS_WIRE_LOG,
     CONTROLLER_DIR,
     CONTROLLER_STEPS_FILE,
     CONTROLLER_SUMMARY_FILE,
@@ -84,6 +86,7 @@ from protocols.session import (
     READY,
     SERIAL_FACES_FILE,
     SESSION_FILE,
+    SESSION_KEY_FILE,
 )
 from tiva_hil.metrics import induction_metrics
 from tiva_hil.recovery import recover_recordings
@@ -161,6 +164,11 @@ class SessionConfig:
     kill
         Fault injection: SIGKILL to the "controller", the "emulator" or the "hub" once the
         bus's SIM_CLOCK reaches this simulation time, s.
+    can_profile
+        "secure" (every frame authenticated on CAN FD, PROTOCOL.md section 9) or "classic".
+    key_file
+        The secure profile's key (a 0600 file); None: a new key for this session, written to
+        the session folder's ``secoc.key`` (0600).
     """
 
     out: Path
@@ -181,8 +189,12 @@ class SessionConfig:
     speed: float | None = None
     progress: bool = False
     kill: tuple[str, float] | None = None
+    can_profile: str = SECURE
+    key_file: Path | None = None
 
     def __post_init__(self) -> None:
+        if self.can_profile not in (SECURE, CLASSIC):
+            raise ValueError(f"can_profile: {self.can_profile!r} is not one of secure, classic")
         if self.kill is not None and self.kill[0] not in KILLABLE:
             raise ValueError(f"kill: {self.kill[0]!r} is not one of {list(KILLABLE)}")
         if not (math.isfinite(self.minutes) and self.minutes > 0):
@@ -224,6 +236,8 @@ class SessionResult:
     verdict: Verdict | None = None
     #: faults the session itself injected (a kill: its target and simulation time)
     injected: dict[str, Any] = field(default_factory=dict)
+    #: the CAN profile, and what the session's own receiver saw on the wire under it
+    security: dict[str, Any] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -560,6 +574,7 @@ def run_session(config: SessionConfig, argv: Sequence[str] | None = None) -> Ses
     interrupted = False
     error: str | None = None
     recorder: _BusRecorder | None = None
+    recorder_bus: SecureBus | None = None
     killer: _KillAt | None = None
     with contextlib.ExitStack() as stack, _Interrupt() as interrupt:
         try:
@@ -570,12 +585,27 @@ def run_session(config: SessionConfig, argv: Sequence[str] | None = None) -> Ses
                     "and cannot join the session's processes; use no interface (the embedded "
                     "hub), 'remote' with a hub, or 'socketcan'"
                 )
+            secure = config.can_profile == SECURE
+            key_path = config.key_file or out / SESSION_KEY_FILE
+            if secure and config.key_file is None:
+                create_key_file(key_path)  # one key per session, 0600
             if choice.embedded_hub:
                 hub = stack.enter_context(HubProcess(port=0, log_path=out / "hub.log"))
                 bus_log = open_bus("remote", hub.url)
             else:
-                bus_log = open_bus(config.interface, config.channel, bitrate=config.bitrate)
+                bus_log = open_bus(
+                    config.interface, config.channel, bitrate=config.bitrate, fd=secure
+                )
             stack.callback(bus_log.shutdown)
+            if secure:
+                # bus.log: the frames the nodes accept, as classic frames (the classic DBC
+                # decodes them); bus_wire.log: the wire as it is, refused frames included
+                wire = can.Logger(str(out / BUS_WIRE_LOG))
+                stack.callback(wire.stop)
+                bus_log = recorder_bus = SecureBus(
+                    bus_log, read_key_file(key_path), "session", on_wire=wire
+                )
+                stack.callback(bus_log.shutdown)
             writer = can.Logger(str(out / BUS_LOG))
             stack.callback(writer.stop)
             listeners: list[can.Listener] = [writer]
@@ -595,6 +625,9 @@ def run_session(config: SessionConfig, argv: Sequence[str] | None = None) -> Ses
             recorder = _BusRecorder(bus_log, listeners)
             stack.callback(recorder.stop)
             bus_args, env = _child_bus(choice, hub)
+            bus_args += ["--can-profile", config.can_profile]
+            if secure:
+                bus_args += ["--key-file", str(key_path)]
             try:
                 if config.via == "serial":
                     emulator = _start_serial_devices(config, bus_args, env, gateways, interrupt)
@@ -646,7 +679,14 @@ def run_session(config: SessionConfig, argv: Sequence[str] | None = None) -> Ses
         injected["kill"] = {"target": killer.target, "at_s": killer.killed_at_s}
     if recovered:
         injected["recovered_recording_rows"] = recovered
-    result = dataclasses.replace(result, verdict=verdict, injected=injected)
+    security = {"profile": config.can_profile}
+    if recorder_bus is not None:
+        security = {
+            **recorder_bus.report(),
+            "key_file": str(config.key_file or out / SESSION_KEY_FILE),
+            "wire_log": BUS_WIRE_LOG,
+        }
+    result = dataclasses.replace(result, verdict=verdict, injected=injected, security=security)
     _write_session_files(config, result, choice, hub, argv, started_utc, started)
     return result
 
@@ -859,6 +899,7 @@ def _write_session_files(
         "ok": result.ok,
         "verdict": None if verdict is None else verdict.as_json(),
         "injected": result.injected,
+        "security": result.security,
         "interrupted": result.interrupted,
         "config": {
             "controller": config.controller,

@@ -7,6 +7,11 @@ Every end of a session has one outcome and a cause:
 - ``safety-event``: the session ran, but the controller's supervisor recorded a safety event
   (a pump alarm, a pump that did not follow the controller's commands, a foreign NMT or SDO
   change of a pump): the cause names the first one, ``safety_events`` lists them all;
+- ``security-event``: the session ran, but frames that failed the secure profile's
+  authentication (a classic, forged or replayed frame: another sender on the bus) were refused
+  by the controller or the emulator: the cause names the first and the count. Such frames never
+  reach the nodes, so this says an attack (or a stray sender) was stopped, not that it did harm;
+  a safety event of the same session comes first. Other outcomes name the refusals too;
 - ``peer-lost``: a process lost its peer (the controller the emulator's devices, the emulator
   the controller's heartbeat, either the hub), or a child was killed;
 - ``error``: anything else (the bus does not open, a child refuses its arguments or fails to
@@ -48,6 +53,7 @@ class Outcome(enum.Enum):
     COMPLETED = "completed"
     INTERRUPTED = "interrupted"
     SAFETY_EVENT = "safety-event"
+    SECURITY_EVENT = "security-event"
     PEER_LOST = "peer-lost"
     ERROR = "error"
 
@@ -62,6 +68,7 @@ _EXIT_CODES = {
     Outcome.ERROR: 1,
     Outcome.SAFETY_EVENT: 3,
     Outcome.PEER_LOST: 4,
+    Outcome.SECURITY_EVENT: 5,
     Outcome.INTERRUPTED: 130,
 }
 
@@ -75,6 +82,8 @@ class Verdict:
     simulated_s: float | None
     planned_s: float
     safety_events: tuple[dict[str, str], ...] = field(default=())
+    #: frames refused by the secure profile, by process ("controller", "emulator")
+    refused_frames: dict[str, int] = field(default_factory=dict)
 
     @property
     def complete(self) -> bool:
@@ -89,6 +98,7 @@ class Verdict:
             "simulated_s": self.simulated_s,
             "planned_s": self.planned_s,
             "safety_events": list(self.safety_events),
+            "refused_frames": dict(self.refused_frames),
         }
 
 
@@ -112,6 +122,27 @@ def read_safety_events(out: Path) -> tuple[dict[str, str], ...]:
             return tuple(row for row in csv.DictReader(f) if is_safety_event(row.get("kind", "")))
     except OSError:
         return ()
+
+
+def _refusals(summaries: dict[str, dict[str, Any]]) -> tuple[dict[str, int], str | None]:
+    """Frames the secure profile refused, by process, and the first refusal in words."""
+    counts: dict[str, int] = {}
+    first: str | None = None
+    for name, summary in summaries.items():
+        security = summary.get("security")
+        if not isinstance(security, dict) or not security.get("refused"):
+            continue
+        counts[name] = int(security["refused"])
+        f = security.get("first_refusal") or {}
+        if first is None:
+            reasons = ", ".join(
+                f"{n} {r}" for r, n in sorted(security.get("refused_by_reason", {}).items())
+            )
+            first = (
+                f"{counts[name]} frames refused by the {name}'s secure profile ({reasons}), "
+                f"the first at t = {f.get('t_s')} s on {f.get('cob_id')}: {f.get('reason')}"
+            )
+    return counts, first
 
 
 def _killed(name: str, code: int | None) -> str | None:
@@ -149,9 +180,12 @@ def session_verdict(
     last_tick = emulator.get("last_tick_s")
     simulated_s = float(last_tick) if isinstance(last_tick, int | float) else None
     events = read_safety_events(out)
+    refused, first_refusal = _refusals({CONTROLLER_DIR: controller, EMULATOR_DIR: emulator})
 
     def verdict(outcome: Outcome, cause: str) -> Verdict:
-        return Verdict(outcome, cause, simulated_s, planned_s, events)
+        if first_refusal is not None and outcome is not Outcome.SECURITY_EVENT:
+            cause = f"{cause}; {first_refusal}"
+        return Verdict(outcome, cause, simulated_s, planned_s, events, refused)
 
     if interrupted:
         return verdict(Outcome.INTERRUPTED, "stopped by the user")
@@ -189,4 +223,6 @@ def session_verdict(
     if simulated_s is None or simulated_s < planned_s:
         reached = "no tick" if simulated_s is None else f"t = {simulated_s:g} s"
         return verdict(Outcome.ERROR, f"the session ended at {reached} of {planned_s:g} s")
+    if first_refusal is not None:
+        return verdict(Outcome.SECURITY_EVENT, first_refusal)
     return verdict(Outcome.COMPLETED, f"every tick ran ({planned_s:g} s simulated)")

@@ -5,9 +5,14 @@ from __future__ import annotations
 
 import argparse
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import TypeVar
 
+import can
+
+from bridge.bus import add_bus_arguments, open_bus_from_args
+from bridge.faults import add_fault_arguments, wrap_faulty
+from bridge.secure_bus import add_secure_arguments, wrap_secure
 from controllers.registry import check_controller_name
 from patient_emulator.models.pk import Covariates
 from patient_emulator.models.spec import nominal_spec, parse_patient
@@ -70,3 +75,21 @@ def _modelled_patient(text: str) -> Covariates:
 patient: Callable[[str], Covariates] = checked(_modelled_patient)
 #: a built-in controller (pid, nmpc, mmpc) or a user's ``module:factory``
 controller_name: Callable[[str], str] = checked(check_controller_name)
+
+
+def add_process_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    """The bus options of a process of the bench: python-can's, ``--faults``, and the secure
+    profile's ``--can-profile`` and ``--key-file``."""
+    add_bus_arguments(parser)
+    add_fault_arguments(parser)
+    add_secure_arguments(parser)
+
+
+def open_process_bus(
+    args: argparse.Namespace, name: str, emcy_nodes: Sequence[int] = ()
+) -> can.BusABC:
+    """The process's bus (:func:`add_process_bus_arguments`): the secure profile on the bus,
+    faults (if any) on the frames before they are secured. Raises ``can.CanError``,
+    :class:`bridge.secure_bus.KeyFileError` or ``ValueError`` naming what is wrong."""
+    secure = wrap_secure(open_bus_from_args(args), args, name, emcy_nodes)
+    return wrap_faulty(secure, args.faults, name)

@@ -47,11 +47,11 @@ from typing import Any, Final
 
 import can
 
-from bridge.bus import add_bus_arguments, open_bus_from_args
 from bridge.controller_link import HEARTBEAT_TIMEOUT_S, ControllerLink, SdoReadError
-from bridge.faults import add_fault_arguments, wrap_faulty
 from bridge.processes import args as cli_args
+from bridge.processes.args import add_process_bus_arguments, open_process_bus
 from bridge.recording import RecordingOptions, SessionRecorder, add_recording_arguments
+from bridge.secure_bus import security_report
 from controllers.base import Controller
 from controllers.devices import DeviceClients
 from controllers.presets import CONTROLLER_PRESETS
@@ -415,8 +415,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--log-level", default="INFO", help="logging level (%(default)s)")
     add_recording_arguments(parser)
-    add_bus_arguments(parser)
-    add_fault_arguments(parser)
+    add_process_bus_arguments(parser)
     return parser
 
 
@@ -463,6 +462,7 @@ def _write_summary(path: Path, outcome: Outcome, args: argparse.Namespace, proc:
                 for t, e in proc.clients.emcy_log
             ],
             faults_injected=dict(getattr(proc.link.bus, "injected", {})),
+            security=security_report(proc.link.bus),
             safety_events=[
                 {
                     "t_s": e.t_s,
@@ -509,7 +509,7 @@ def main(argv: list[str] | None = None) -> int:
             args.controller, _patient_spec(args), args.preset, solver_method=args.solver
         )
         link = ControllerLink(
-            wrap_faulty(open_bus_from_args(args), args.faults, "tiva-controller"),
+            open_process_bus(args, "tiva-controller"),
             heartbeat_timeout_s=args.heartbeat_timeout_s,
         )
         proc = ControllerProcess(

@@ -51,8 +51,6 @@ from typing import IO
 import can
 import canopen
 
-from bridge.bus import add_bus_arguments, open_bus_from_args
-from bridge.faults import add_fault_arguments, wrap_faulty
 from bridge.node import BadFrame, Endpoint, Received
 from bridge.processes import args as cli_args
 from bridge.processes.pump_sdo import add_pump_sdo_server
@@ -62,6 +60,7 @@ from bridge.recording import (
     add_recording_arguments,
     install_exit_handlers,
 )
+from bridge.secure_bus import KeyFileError, security_report
 from patient_emulator.device_faults import DEVICE_FAULT_KINDS, DeviceFault
 from patient_emulator.disturbances import PROFILES
 from patient_emulator.emulator_core import (
@@ -93,6 +92,7 @@ from protocols.frames import (
 )
 from protocols.ids import (
     COB_SIM_ACK,
+    DEVICE_NODE_IDS,
     NODE_BIS_MONITOR,
     NODE_CONTROLLER,
     RPDO1_BASE,
@@ -491,6 +491,7 @@ class Emulator:
             "frames_repeated": counts.repeated,
             "frames_lost": counts.lost,
             "bad_frames": {kind.name: n for kind, n in counts.bad},
+            "security": security_report(self.endpoint.bus),
         }
 
 
@@ -527,7 +528,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Patient emulator: the pumps 0x21/0x22 and the BIS monitor 0x30 as CANopen "
         "nodes, driven by a PK/PD patient and the simulation clock (TIVA-CAN v1).",
     )
-    add_bus_arguments(parser)
+    cli_args.add_process_bus_arguments(parser)
     who = parser.add_argument_group("patient (default: 35,170,70,M)")
     who.add_argument(
         "--patient",
@@ -623,7 +624,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--log-level", default="INFO", help="logging level (%(default)s)")
     add_recording_arguments(parser)
-    add_fault_arguments(parser)
     return parser
 
 
@@ -712,8 +712,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.unplug and not args.serial_faces:
         parser.error("--unplug: needs --serial-faces")
     try:
-        bus = wrap_faulty(open_bus_from_args(args), args.faults, "tiva-emulator")
-    except (can.CanError, ValueError) as exc:
+        bus = cli_args.open_process_bus(args, "tiva-emulator", DEVICE_NODE_IDS)
+    except (can.CanError, ValueError, KeyFileError) as exc:
         print(f"tiva-emulator: error: cannot open the bus: {exc}", file=sys.stderr)
         return ExitReason.BUS_FAILED.code
     if args.serial_faces:
@@ -794,6 +794,7 @@ def _main_serial_faces(args: argparse.Namespace, core: EmulatorCore, bus: can.Bu
             "slips": None if emulator is None else emulator.slips,
             "slipped_wall_s": None if emulator is None else emulator.slipped_wall_s,
             "last_tick_s": core.t_s,
+            "security": security_report(bus),
         }
         (args.out / EMULATOR_SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n", "utf-8")
     return code

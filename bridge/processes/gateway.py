@@ -100,6 +100,7 @@ import can
 from bridge.bus import add_bus_arguments, open_bus_from_args
 from bridge.node import Endpoint, Received
 from bridge.processes.pump_sdo import add_pump_sdo_server
+from bridge.secure_bus import KeyFileError, add_secure_arguments, wrap_secure
 from bridge.serial_bis import BisCommError, BisReading, BisVistaDriver
 from bridge.serial_ne1000 import (
     RUNNING,
@@ -804,6 +805,7 @@ def build_parser() -> argparse.ArgumentParser:
         )
         p.add_argument("--log-level", default="INFO", help="logging level (%(default)s)")
         add_bus_arguments(p)
+        add_secure_arguments(p)
     pump.add_argument("--node", type=_node_id, required=True, help="0x21 or 0x22")
     pump.add_argument("--drug", choices=sorted(_DRUGS), required=True)
     pump.add_argument(
@@ -871,8 +873,12 @@ def main(argv: list[str] | None = None) -> int:
         except (PumpError, ValueError) as exc:
             parser.error(str(exc))
     try:
-        bus = open_bus_from_args(args)
-    except (can.CanError, ValueError) as exc:
+        # the gateway is the bridged device's node: it secures its frames and checks the
+        # controller's with the key of its configuration (--key-file)
+        bus = wrap_secure(
+            open_bus_from_args(args), args, f"tiva-bridge 0x{args.node:02X}", (args.node,)
+        )
+    except (can.CanError, ValueError, KeyFileError) as exc:
         print(f"tiva-bridge: error: cannot open the bus: {exc}", file=sys.stderr)
         return 1
     gateway: PumpGateway | MonitorGateway
