@@ -23,7 +23,6 @@ import argparse
 import contextlib
 import logging
 import secrets
-import struct
 import threading
 import time
 from collections import Counter
@@ -37,7 +36,15 @@ from bridge.hub_auth import HubAuthError, read_secret_file, state_folder, write_
 from protocols.errors import TivaHilError
 from protocols.frames import Emcy, EmcyCode, ErrorRegister, SimClock
 from protocols.ids import COB_NMT, COB_SIM_CLOCK, RPDO1_BASE, SDO_RX_BASE, emcy_cob_id
-from protocols.secoc import KEY_BYTES, SecOcKey, SecOcReceiver, SecOcSender, SecOcStatus
+from protocols.secoc import (
+    KEY_BYTES,
+    REASON_CODES,
+    SECURITY_EMCY,
+    SecOcKey,
+    SecOcReceiver,
+    SecOcSender,
+    SecOcStatus,
+)
 
 __all__ = [
     "CLASSIC",
@@ -55,15 +62,6 @@ CLASSIC: Final = "classic"
 SECURE: Final = "secure"
 #: at most one security EMCY per node, and one count line in the log, per this many s of wall time
 EMCY_INTERVAL_S: Final = 1.0
-_EMCY_DATA: Final = struct.Struct("<HBH")  # refused COB-ID, reason, refusals since the last
-_REASON_CODES: Final = {
-    SecOcStatus.NOT_SECURED: 1,
-    SecOcStatus.MALFORMED: 2,
-    SecOcStatus.BAD_MAC: 3,
-    SecOcStatus.REPLAYED: 4,
-}
-#: security EMCY byte 5 -> reason (PROTOCOL.md 9.4)
-REASONS: Final = {code: status.value for status, code in _REASON_CODES.items()}
 
 logger = logging.getLogger(__name__)
 
@@ -279,7 +277,7 @@ class SecureBus(can.BusABC):  # type: ignore[misc]
             self._emcy_due[node] = (last, since)
             return
         self._emcy_due[node] = (now, 0)
-        manufacturer = _EMCY_DATA.pack(cob_id, _REASON_CODES[status], min(since, 0xFFFF))
+        manufacturer = SECURITY_EMCY.pack(cob_id, REASON_CODES[status], min(since, 0xFFFF))
         frame = Emcy(
             node,
             EmcyCode.SECURITY_REFUSED,
@@ -287,7 +285,11 @@ class SecureBus(can.BusABC):  # type: ignore[misc]
             manufacturer.ljust(5, b"\0"),
         )
         try:
-            self.send(can.Message(arbitration_id=emcy_cob_id(node), data=frame.encode()))
+            self.send(
+                can.Message(
+                    arbitration_id=emcy_cob_id(node), data=frame.encode(), is_extended_id=False
+                )
+            )
             self.emcy_sent += 1
         except can.CanError as exc:
             logger.warning("%s: security EMCY of 0x%02X not sent: %s", self.name, node, exc)

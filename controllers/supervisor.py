@@ -49,6 +49,7 @@ from protocols.frames import (
     BisProc3,
     Emcy,
     EmcyCode,
+    ErrorRegister,
     NmtCommand,
     NmtState,
     PumpAlarm,
@@ -59,6 +60,7 @@ from protocols.frames import (
     PumpVolume,
 )
 from protocols.ids import NODE_CONTROLLER, NODE_PROPOFOL_PUMP, NODE_REMIFENTANIL_PUMP
+from protocols.secoc import REASONS, SECURITY_EMCY
 from protocols.units import ul_h_from_mg_s, ul_h_from_ug_s
 
 __all__ = [
@@ -77,8 +79,6 @@ __all__ = [
 
 #: a BIS older than this is stale (PROTOCOL.md section 5), s
 BIS_STALE_AFTER_S: Final = 2.0
-#: CiA 301 error register bit 0, "generic error", set while the controller holds
-_GENERIC_ERROR: Final = 0x01
 _CMD_SEQ_MODULO: Final = 256
 _NO_ALARM: Final = PumpAlarm(0)
 # the bits tested every tick, as plain ints (no IntFlag arithmetic on the hot path)
@@ -187,6 +187,8 @@ class SupervisorEventKind(enum.Enum):
     PUMP_ALARM_CLEARED = "pump-alarm-cleared"
     COMMAND_NOT_ACKNOWLEDGED = "command-not-acknowledged"
     DEVICE_EMCY = "device-emcy"
+    #: a device refused frames that failed the secure profile's authentication (EMCY 0xFF20)
+    SECURITY_REFUSED = "security-refused"
     CONTROLLER = "controller"
     SAFETY_RATE_MISMATCH = SafetyKind.RATE_MISMATCH.value
     SAFETY_FOREIGN_COMMAND = SafetyKind.FOREIGN_COMMAND.value
@@ -407,6 +409,19 @@ class ControllerCore:
         events: list[SupervisorEvent] = []
         emcy: list[Emcy] = []
         for frame in inputs.emcy:
+            if frame.error_code == EmcyCode.SECURITY_REFUSED:
+                cob_id, reason, count = SECURITY_EMCY.unpack_from(frame.manufacturer)
+                events.append(
+                    SupervisorEvent(
+                        t,
+                        SupervisorEventKind.SECURITY_REFUSED,
+                        frame.node_id,
+                        f"EMCY 0xFF20: refused frames on 0x{cob_id:03X} "
+                        f"({REASONS.get(reason, f'reason {reason}')}), "
+                        f"{count} since the previous report",
+                    )
+                )
+                continue
             events.append(
                 SupervisorEvent(
                     t,
@@ -566,7 +581,7 @@ class ControllerCore:
             else:
                 flags = inputs.bis3.flags if inputs.bis3 is not None else None
                 why = f"BIS invalid (value {inputs.bis1.bis}, flags {flags!r})"
-            emcy.append(Emcy(NODE_CONTROLLER, EmcyCode.BIS_INVALID_OR_STALE, _GENERIC_ERROR))
+            emcy.append(Emcy(NODE_CONTROLLER, EmcyCode.BIS_INVALID_OR_STALE, ErrorRegister.GENERIC))
             events.append(
                 SupervisorEvent(
                     t_s,

@@ -24,12 +24,16 @@ __all__ = [
     "BIS_MONITOR_EDS",
     "DBC",
     "PUMP_DRUGS",
+    "SECURE_DBC",
+    "SECURE_TRAILER",
     "SYRINGE_PUMP_EDS",
     "DrugCode",
     "OdObject",
     "bis_monitor_object_dictionary",
     "load_dbc",
+    "load_secure_dbc",
     "pump_object_dictionary",
+    "secure_dbc_text",
 ]
 
 _ROOT: Final = Path(str(importlib.resources.files("protocols")))
@@ -82,6 +86,78 @@ def load_dbc() -> cantools.database.can.Database:
     return cantools.database.load_file(str(DBC), database_format="dbc", strict=True)  # type: ignore[return-value]
 
 
+#: the secure profile's frames (PROTOCOL.md section 9), made from ``tiva_can.dbc`` by
+#: :func:`secure_dbc_text` (``python -m protocols.descriptions`` writes it)
+SECURE_DBC: Final = _ROOT / "tiva_can_secure.dbc"
+#: the trailer of a secured frame: name, start bit, length in bits (little-endian, unsigned)
+SECURE_TRAILER: Final = (("secoc_n", 64, 8), ("secoc_fv24", 72, 24), ("secoc_mac", 96, 64))
+
+
+def secure_dbc_text() -> str:
+    """``tiva_can.dbc`` as the secure profile carries it: every message a CAN FD frame of 20
+    bytes on the same identifier, its signals where they were, then the trailer
+    (:data:`SECURE_TRAILER`: the classic length, the freshness value's low 24 bits, the MAC)."""
+    import collections
+    import copy
+
+    from cantools.database.can import Database, Message, Signal
+    from cantools.database.can.formats.dbc.dbc_attribute import DbcAttribute
+    from cantools.database.can.formats.dbc.dbc_attribute_definition import (
+        DbcAttributeDefinition,
+    )
+    from cantools.database.can.formats.dbc.dbc_specifics import DbcSpecifics
+
+    from protocols.secoc import SECURED_LENGTH
+
+    classic = load_dbc()
+    messages = []
+    for m in classic.messages:
+        trailer = [
+            Signal(
+                name,
+                start,
+                length,
+                is_signed=False,
+                minimum=0,
+                maximum=(1 << length) - 1,
+                receivers=list(m.signals[0].receivers),
+            )
+            for name, start, length in SECURE_TRAILER
+        ]
+        messages.append(
+            Message(
+                frame_id=m.frame_id,
+                name=m.name,
+                length=SECURED_LENGTH,
+                signals=[copy.deepcopy(sig) for sig in m.signals] + trailer,
+                senders=list(m.senders),
+                comment=m.comment,
+                is_fd=True,
+                strict=True,
+            )
+        )
+    # BusType "CAN FD" makes cantools write (and read back) every message's VFrameFormat
+    bus_type = DbcAttributeDefinition("BusType", default_value="CAN", type_name="STRING")
+    specifics = DbcSpecifics(
+        attributes=collections.OrderedDict(BusType=DbcAttribute("CAN FD", bus_type)),
+        attribute_definitions=collections.OrderedDict(BusType=bus_type),
+    )
+    db = Database(
+        messages=messages,
+        nodes=classic.nodes,
+        version=f"{classic.version} secure profile S1",
+        dbc_specifics=specifics,
+    )
+    return db.as_dbc_string()
+
+
+def load_secure_dbc() -> cantools.database.can.Database:
+    """The secured frames as a cantools database (strict)."""
+    import cantools.database
+
+    return cantools.database.load_file(str(SECURE_DBC), database_format="dbc", strict=True)  # type: ignore[return-value]
+
+
 def pump_object_dictionary(node_id: int) -> canopen.ObjectDictionary:
     """The object dictionary of pump ``node_id`` (0x21 or 0x22) with its defaults.
 
@@ -108,3 +184,8 @@ def bis_monitor_object_dictionary(node_id: int = NODE_BIS_MONITOR) -> canopen.Ob
     import canopen
 
     return canopen.import_od(str(BIS_MONITOR_EDS), node_id)
+
+
+if __name__ == "__main__":  # regenerate the secure profile's DBC from the classic one
+    SECURE_DBC.write_text(secure_dbc_text(), encoding="utf-8")
+    print(f"wrote {SECURE_DBC}")

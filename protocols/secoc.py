@@ -39,7 +39,10 @@ __all__ = [
     "FV_BITS_SENT",
     "KEY_BYTES",
     "MAC_BYTES",
+    "REASONS",
+    "REASON_CODES",
     "SECURED_LENGTH",
+    "SECURITY_EMCY",
     "SecOcKey",
     "SecOcReceiver",
     "SecOcSender",
@@ -129,6 +132,11 @@ class SecOcSender:
         return secure_frame(self._key, cob_id, data, fv)
 
 
+#: bytes 3-7 of the security EMCY 0xFF20 (PROTOCOL.md 9.4): refused COB-ID, reason, refusals
+#: since the previous one (u16, saturating)
+SECURITY_EMCY: Final = struct.Struct("<HBH")
+
+
 class SecOcStatus(enum.Enum):
     """What a receiver made of a frame."""
 
@@ -141,6 +149,17 @@ class SecOcStatus(enum.Enum):
     @property
     def accepted(self) -> bool:
         return self is SecOcStatus.ACCEPTED
+
+
+#: the reason byte of the security EMCY
+REASON_CODES: Final = {
+    SecOcStatus.NOT_SECURED: 1,
+    SecOcStatus.MALFORMED: 2,
+    SecOcStatus.BAD_MAC: 3,
+    SecOcStatus.REPLAYED: 4,
+}
+#: reason byte -> reason
+REASONS: Final = {code: status.value for status, code in REASON_CODES.items()}
 
 
 @dataclass(frozen=True)

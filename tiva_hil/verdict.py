@@ -125,24 +125,26 @@ def read_safety_events(out: Path) -> tuple[dict[str, str], ...]:
 
 
 def _refusals(summaries: dict[str, dict[str, Any]]) -> tuple[dict[str, int], str | None]:
-    """Frames the secure profile refused, by process, and the first refusal in words."""
+    """Frames the secure profile refused, by process, and the refusals in words."""
     counts: dict[str, int] = {}
-    first: str | None = None
+    parts: list[str] = []
+    first: dict[str, Any] = {}
     for name, summary in summaries.items():
         security = summary.get("security")
         if not isinstance(security, dict) or not security.get("refused"):
             continue
         counts[name] = int(security["refused"])
-        f = security.get("first_refusal") or {}
-        if first is None:
-            reasons = ", ".join(
-                f"{n} {r}" for r, n in sorted(security.get("refused_by_reason", {}).items())
-            )
-            first = (
-                f"{counts[name]} frames refused by the {name}'s secure profile ({reasons}), "
-                f"the first at t = {f.get('t_s')} s on {f.get('cob_id')}: {f.get('reason')}"
-            )
-    return counts, first
+        reasons = ", ".join(
+            f"{n} {r}" for r, n in sorted(security.get("refused_by_reason", {}).items())
+        )
+        parts.append(f"{name} {counts[name]} ({reasons})")
+        first = first or (security.get("first_refusal") or {})
+    if not counts:
+        return counts, None
+    return counts, (
+        f"{sum(counts.values())} frames refused by the secure profile: {'; '.join(parts)}; "
+        f"the first at t = {first.get('t_s')} s on {first.get('cob_id')}: {first.get('reason')}"
+    )
 
 
 def _killed(name: str, code: int | None) -> str | None:
@@ -180,7 +182,7 @@ def session_verdict(
     last_tick = emulator.get("last_tick_s")
     simulated_s = float(last_tick) if isinstance(last_tick, int | float) else None
     events = read_safety_events(out)
-    refused, first_refusal = _refusals({CONTROLLER_DIR: controller, EMULATOR_DIR: emulator})
+    refused, first_refusal = _refusals({EMULATOR_DIR: emulator, CONTROLLER_DIR: controller})
 
     def verdict(outcome: Outcome, cause: str) -> Verdict:
         if first_refusal is not None and outcome is not Outcome.SECURITY_EVENT:

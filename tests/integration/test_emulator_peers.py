@@ -479,6 +479,8 @@ def start_emulator(hub: HubProcess, out: Path, *args: str) -> subprocess.Popen[s
             "35,170,70,M",
             "--log-level",
             "WARNING",
+            "--can-profile",  # its peers here are classic CAN tools
+            "classic",
             *args,
         ],
         env={**os.environ, **bus_environment(hub.url)},

@@ -301,7 +301,9 @@ def test_a_muted_monitor_holds_the_rates_with_emcy_ff10(tmp_path: Path, hub: Hub
     thread = threading.Thread(target=mute_the_monitor, daemon=True)
     thread.start()
     try:
-        process = start_session(out, minutes=1.5, interface="remote", channel=hub.url)
+        process = start_session(
+            out, minutes=1.5, interface="remote", channel=hub.url, can_profile="classic"
+        )
         assert finish(process) == 0
     finally:
         stop.set()
@@ -426,6 +428,8 @@ def test_controller_without_an_emulator_gives_up_after_its_start_timeout(
             "--out",
             str(tmp_path),
             *bus,
+            "--can-profile",
+            "classic",
             "--start-timeout-s",
             "1",
         ],
@@ -459,7 +463,16 @@ def test_a_controller_that_never_gets_ready_still_leaves_session_json(tmp_path: 
 def test_sigterm_stops_the_controller_with_its_records(tmp_path: Path, hub: HubProcess) -> None:
     bus = ["--interface", "remote", "--channel", hub.url]
     process = subprocess.Popen(
-        [sys.executable, "-m", "bridge.processes.controller", "--out", str(tmp_path), *bus],
+        [
+            sys.executable,
+            "-m",
+            "bridge.processes.controller",
+            "--out",
+            str(tmp_path),
+            *bus,
+            "--can-profile",
+            "classic",
+        ],
         stdin=subprocess.DEVNULL,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -585,12 +598,18 @@ def _third_node(hub: HubProcess, at_ms: int, act: Any, stop: threading.Event) ->
 
 
 def _with_third_node(out: Path, hub: HubProcess, at_ms: int, act: Any, minutes: float = 1.5) -> int:
-    """The exit code of a session on ``hub`` while :func:`_third_node` acts on it."""
+    """The exit code of a session on ``hub`` while :func:`_third_node` acts on it. The session
+    runs the classic profile: these tests are of the safety monitor alone, that must catch what
+    authentication misses (the secure profile's refusals: tests/integration/test_rogue.py)."""
     stop = threading.Event()
     thread = threading.Thread(target=_third_node, args=(hub, at_ms, act, stop), daemon=True)
     thread.start()
     try:
-        return finish(start_session(out, minutes=minutes, interface="remote", channel=hub.url))
+        return finish(
+            start_session(
+                out, minutes=minutes, interface="remote", channel=hub.url, can_profile="classic"
+            )
+        )
     finally:
         stop.set()
         thread.join(5.0)
@@ -649,8 +668,8 @@ def test_one_stray_frame_with_a_valid_crc_leaves_the_pump_in_sync(
 
 def test_sdo_rewrites_of_the_safety_objects_are_caught(tmp_path: Path, hub: HubProcess) -> None:
     """A third node puts the propofol pump in pre-operational, rewrites its concentration over
-    SDO (canopen's own client) and starts it again: the controller sees the NMT change, re-reads
-    the safety objects, and stops the pump for good."""
+    SDO (canopen's own client) and starts it again, on a classic bus: the controller sees the NMT
+    change, re-reads the safety objects, and stops the pump for good."""
     import canopen
 
     from protocols.descriptions import pump_object_dictionary
@@ -667,7 +686,8 @@ def test_sdo_rewrites_of_the_safety_objects_are_caught(tmp_path: Path, hub: HubP
                 continue
             if len(steps) >= 30:
                 break
-        # a node of this user (it knows the hub's secret): what authentication cannot stop
+        # a node of this user (it knows the hub's secret) on a classic bus: what only the
+        # safety monitor stops
         network = canopen.Network(open_bus("remote", hub.url))
         network.notifier = can.Notifier(network.bus, network.listeners, 0.1)
         try:
@@ -687,7 +707,14 @@ def test_sdo_rewrites_of_the_safety_objects_are_caught(tmp_path: Path, hub: HubP
     thread.start()
     try:
         # in real time (10 x): a lockstep PID session may end before an SDO transfer does
-        session = start_session(out, minutes=1.5, speed=10.0, interface="remote", channel=hub.url)
+        session = start_session(
+            out,
+            minutes=1.5,
+            speed=10.0,
+            interface="remote",
+            channel=hub.url,
+            can_profile="classic",
+        )
         code = finish(session)
     finally:
         stop.set()

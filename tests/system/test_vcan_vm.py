@@ -293,7 +293,7 @@ def _stop_candump(dump: subprocess.Popen[bytes], path: Path, bus: Any) -> None:
 
 def session_commands(controller: str, minutes: float, out: Path) -> dict[str, list[str]]:
     """The user's two commands on vcan0 (README), with timeouts for the slow emulated CPU."""
-    bus = ["--interface", "socketcan", "--channel", VCAN]
+    bus = ["--interface", "socketcan", "--channel", VCAN, "--can-profile", "classic"]
     return {
         "controller": [
             "tiva-controller",

@@ -503,7 +503,7 @@ def test_command_line_refuses_bad_input_at_the_edge(capsys: pytest.CaptureFixtur
 
     channel = f"test-gateway-{next(_channels)}"
     common = ["--drug", "propofol", "--concentration", "20000"]
-    common += ["--interface", "virtual", "--channel", channel]
+    common += ["--interface", "virtual", "--channel", channel, "--can-profile", "classic"]
     with pytest.raises(SystemExit) as bad_node:
         main(["pump", "--port", "loop://", "--node", "0x30", *common])
     assert bad_node.value.code == 2
