@@ -5,6 +5,8 @@ Set-up of each case: this process sends frames and an echo peer sends each one b
 identifier plus one.
 
 - baseline: two ``virtual`` buses in this process, the echo in a thread;
+- stock: python-can-remote's own server (its web page switched off, on 127.0.0.1) and python-can's
+  stock ``remote`` clients, the echo in a child process: what our hub replaces;
 - hub: a hub child process (``python -m bridge.processes.hub``), the echo in another child process,
   both clients on python-can's ``remote`` interface through :func:`bridge.bus.open_bus`
   (the shape of a bench session: controller and emulator in separate processes).
@@ -143,6 +145,63 @@ def measure_hub() -> Result:
                 echo.stdout.close()
 
 
+#: the stock python-can-remote server, its web page switched off (it would serve files), bound to
+#: 127.0.0.1, on python-can's virtual interface as our hub is; prints its port
+STOCK_SERVER = r"""
+import can_remote.server as server
+def no_files(self):
+    self.send_error(404)
+server.ClientRequestHandler.send_trace_webpage = no_files
+stock = server.RemoteServer("127.0.0.1", 0, channel="bench-stock", interface="virtual")
+print(stock.server_address[1], flush=True)
+stock.serve_forever()
+"""
+
+#: the stock client of the stock server: python-can's remote interface, as it is
+STOCK_ECHO = r"""
+import sys
+import can
+with can.Bus(interface="remote", channel=sys.argv[1]) as bus:
+    print("CONNECTED", flush=True)
+    while True:
+        msg = bus.recv(10.0)
+        if msg is None or msg.arbitration_id == 0x7FF:
+            break
+        bus.send(can.Message(arbitration_id=msg.arbitration_id + 1, data=msg.data,
+                             is_extended_id=False))
+"""
+
+
+def measure_stock() -> Result:
+    """The stock server and stock clients (python-can's ``remote`` interface): what the hub would
+    be without our server, client and door."""
+    server = subprocess.Popen(
+        [sys.executable, "-c", STOCK_SERVER], stdout=subprocess.PIPE, text=True
+    )
+    echo: subprocess.Popen[str] | None = None
+    try:
+        assert server.stdout is not None
+        url = f"ws://127.0.0.1:{server.stdout.readline().strip()}/"
+        echo = subprocess.Popen(
+            [sys.executable, "-c", STOCK_ECHO, url], stdout=subprocess.PIPE, text=True
+        )
+        assert echo.stdout is not None
+        if echo.stdout.readline().strip() != "CONNECTED":
+            raise RuntimeError(f"stock echo peer did not connect (exit code {echo.poll()})")
+        with can.Bus(interface="remote", channel=url) as bus:
+            result = measure(bus)
+        echo.wait(RECV_TIMEOUT_S)
+        return result
+    finally:
+        for process in (echo, server):
+            if process is not None:
+                if process.poll() is None:
+                    process.kill()
+                process.wait()
+                if process.stdout is not None:
+                    process.stdout.close()
+
+
 #: the floor: a relay process that copies bytes between two TCP connections on 127.0.0.1 (one
 #: thread per direction, as the hub has one per connection), no WebSocket, no python-can
 RELAY = r"""
@@ -207,6 +266,7 @@ def measure_floor() -> float:
 def main() -> int:
     baseline = measure_virtual()
     hub = measure_hub()
+    stock = measure_stock()
     floor_us = measure_floor()
     print(
         f"bench_hub: {ROUND_TRIPS} round trips, {FRAME_COUNT} frames back to back; "
@@ -230,6 +290,13 @@ def main() -> int:
         f"throughput (echoed frames/s): hub {hub.throughput_frames_s:.0f}, "
         f"virtual {baseline.throughput_frames_s:.0f} "
         f"(hub/virtual {hub.throughput_frames_s / baseline.throughput_frames_s:.2f}x)"
+    )
+    print(
+        f"stock python-can-remote server and clients (web page off): latency median "
+        f"{stock.rtt_median_us:.0f} us, p99 {stock.rtt_p99_us:.0f} us, throughput "
+        f"{stock.throughput_frames_s:.0f} frames/s; ours against stock: latency "
+        f"{hub.rtt_median_us / stock.rtt_median_us:.2f}x, throughput "
+        f"{hub.throughput_frames_s / stock.throughput_frames_s:.2f}x"
     )
     return 0
 

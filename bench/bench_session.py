@@ -42,6 +42,7 @@ from bridge.processes.hub import HubProcess
 from controllers.registry import make_controller
 from patient_emulator.models.spec import DEFAULT_COVARIATES, nominal_spec
 from protocols.frames import ClockState, SimClock
+from protocols.secoc import authentic_data
 from tiva_hil.closed_loop import LoopSettings, run_closed_loop
 from tiva_hil.session import PROCESSES_FILE, SessionConfig, run_session
 
@@ -97,7 +98,11 @@ class Observer:
                 if msg is None:
                     continue
                 if msg.arbitration_id == 0x010:
-                    clock = SimClock.decode(0x010, msg.data)
+                    # a secured frame (secure profile) carries the classic one: read unverified
+                    data = authentic_data(bytes(msg.data)) if msg.is_fd else bytes(msg.data)
+                    if data is None:
+                        continue
+                    clock = SimClock.decode(0x010, data)
                     if self.clock_start is not None or clock.t_ms == 0:
                         self.clock_beats.append(now)
                     if clock.t_ms == 0 and self.clock_start is None:
@@ -120,7 +125,7 @@ def cpu_time_s(pid: int) -> float:
 
 
 def session_speed(
-    controller: str, minutes: float, out: Path, solver: str = "sqp"
+    controller: str, minutes: float, out: Path, solver: str = "sqp", can_profile: str = "secure"
 ) -> tuple[float, dict[str, float]]:
     """Simulated s per wall s, and CPU s per simulated s of the hub, controller and emulator
     processes between SIM_CLOCK(0) and SIM_CLOCK(t_end)."""
@@ -144,6 +149,7 @@ def session_speed(
                     interface="remote",
                     channel=hub.url,
                     controller_args=("--solver", solver),
+                    can_profile=can_profile,
                 )
             )
     if not result.ok or observer.clock_start is None or observer.clock_end is None:

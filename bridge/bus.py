@@ -24,9 +24,13 @@ address, and ``udp_multicast``, are refused before anything is sent.
 from __future__ import annotations
 
 import argparse
+import base64
 import contextlib
 import errno
+import hmac
+import http.client
 import logging
+import secrets
 import socket
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
@@ -38,7 +42,7 @@ import can
 from can.util import load_config, load_environment_config, load_file_config
 from can_remote.client import RemoteBus, RemoteClientProtocol
 from can_remote.websocket import BINARY as _WS_BINARY
-from can_remote.websocket import WebSocket, WebsocketClosed
+from can_remote.websocket import WebSocket, WebsocketClosed, get_accept_key
 
 from bridge.hub import (
     DEFAULT_HUB_PORT,
@@ -56,7 +60,14 @@ from bridge.hub import (
     require_loopback,
     sending_together,
 )
-from bridge.hub_auth import HubAuthError, client_headers
+from bridge.hub_auth import (
+    HUB_PROOF_HEADER,
+    NONCE_HEADER,
+    HubAuthError,
+    client_headers,
+    hub_proof,
+    read_secret,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -238,6 +249,56 @@ def resolve_bus(
     return choice
 
 
+class _ProvenWebSocket(WebSocket):  # type: ignore[misc]
+    """python-can-remote's client WebSocket, whose handshake also checks the hub's proof of the
+    secret (:func:`bridge.hub_auth.hub_proof`): a process that took the hub's port first gets
+    no frame of ours."""
+
+    def connect(
+        self, protocols: list[str], headers: dict[str, str] | None = None, ssl_context: Any = None
+    ) -> None:
+        url = urlparse(self.url)
+        port = url.port or DEFAULT_HUB_PORT
+        headers = {**(headers or {}), **client_headers(port)}
+        key = base64.b64encode(secrets.token_bytes(16)).decode()
+        headers.update(
+            {
+                "Upgrade": "WebSocket",
+                "Connection": "Upgrade",
+                "Sec-WebSocket-Key": key,
+                "Sec-WebSocket-Version": "13",
+                "Sec-WebSocket-Protocol": ",".join(protocols),
+            }
+        )
+        conn = http.client.HTTPConnection(url.netloc)
+        conn.request("GET", url.path or "/", headers=headers)
+        response = conn.getresponse()
+        if response.status != 101:
+            conn.close()
+            raise can.CanInitializationError(
+                f"channel: the hub at {self.url} refused the handshake ({response.status} "
+                f"{response.reason})"
+            )
+        expected = hub_proof(read_secret(port), headers[NONCE_HEADER])
+        given = response.getheader(HUB_PROOF_HEADER) or ""
+        if not hmac.compare_digest(given, expected):
+            conn.close()
+            raise HubAuthError(
+                f"hub: the server at {self.url} did not prove the hub's secret: another process "
+                "holds that port (an impostor, or a hub of another user)"
+            )
+        if response.getheader("Sec-WebSocket-Accept") != get_accept_key(key):
+            conn.close()
+            raise can.CanInitializationError(f"channel: {self.url} is no WebSocket server")
+        self.protocol = response.getheader("Sec-WebSocket-Protocol")
+        if self.protocol not in protocols:
+            conn.close()
+            raise can.CanInitializationError(
+                f"channel: {self.url} speaks {self.protocol!r}, not one of {protocols}"
+            )
+        self.socket = conn.sock
+
+
 class HubBus(RemoteBus):  # type: ignore[misc]
     """python-can's ``remote`` client, made to behave like the other python-can buses.
 
@@ -256,9 +317,8 @@ class HubBus(RemoteBus):  # type: ignore[misc]
         self._owned_hub = owned_hub
         url = channel if "://" in channel else "ws://" + channel
         try:
-            # RemoteBus's connection, with the proof of the hub's secret (bridge.hub_auth)
-            headers = client_headers(urlparse(url).port or DEFAULT_HUB_PORT)
-            websocket = WebSocket(url, [_WS_BINARY_PROTOCOL, "can.json.v1"], headers=headers)
+            # RemoteBus's connection, both sides proving the hub's secret (bridge.hub_auth)
+            websocket = _ProvenWebSocket(url, [_WS_BINARY_PROTOCOL, "can.json.v1"])
             self.remote_protocol = RemoteClientProtocol(config, websocket)
         except HubAuthError as exc:
             self._is_shutdown = True  # nothing to shut down; keeps BusABC.__del__ quiet

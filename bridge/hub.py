@@ -69,7 +69,15 @@ from can_remote.server import ClientRequestHandler, RemoteServer
 from can_remote.websocket import BINARY as _WS_BINARY
 from can_remote.websocket import WebsocketClosed
 
-from bridge.hub_auth import NONCE_HEADER, PROOF_HEADER, create_secret, proof, remove_secret
+from bridge.hub_auth import (
+    HUB_PROOF_HEADER,
+    NONCE_HEADER,
+    PROOF_HEADER,
+    create_secret,
+    hub_proof,
+    proof,
+    remove_secret,
+)
 from protocols.errors import TivaHilError
 
 logger = logging.getLogger(__name__)
@@ -700,6 +708,8 @@ class _HubRequestHandler(ClientRequestHandler):  # type: ignore[misc]
     seen before (:mod:`bridge.hub_auth`); each refusal is logged and counted."""
 
     server: _HubServer
+    #: the hub's proof for the 101 response being made (:func:`bridge.hub_auth.hub_proof`)
+    _hub_proof: str | None = None
 
     def do_GET(self) -> None:
         if self.headers.get("Upgrade", "").lower() != "websocket":
@@ -719,7 +729,15 @@ class _HubRequestHandler(ClientRequestHandler):  # type: ignore[misc]
         if replayed:
             self._refuse(403, "a replayed handshake", "its nonce was seen before")
             return
+        self._hub_proof = hub_proof(self.server.secret, nonce)  # sent with the 101 response
         self.start_websocket()
+
+    def end_headers(self) -> None:
+        proof_of_hub = self._hub_proof
+        if proof_of_hub is not None:
+            self._hub_proof = None
+            self.send_header(HUB_PROOF_HEADER, proof_of_hub)
+        super().end_headers()
 
     def do_HEAD(self) -> None:
         self._refuse(404, "not a WebSocket handshake", "the hub serves no files")

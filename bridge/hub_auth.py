@@ -8,7 +8,9 @@ handshake: its request carries a fresh random nonce (:data:`NONCE_HEADER`) and
 HMAC-SHA256(secret, nonce) (:data:`PROOF_HEADER`). The hub refuses, logs and counts a handshake
 without a valid proof, with a nonce it has seen before (a replayed handshake), or with an
 ``Origin`` header (browsers send one; our clients do not), and serves nothing but the bus (no
-HTTP files).
+HTTP files). The hub proves itself in turn: its 101 response carries HMAC-SHA256(secret, "hub "
++ nonce) (:data:`HUB_PROOF_HEADER`), and a client refuses a hub without it (another process
+that took the port first: an impostor).
 
 The folder is ``$TIVA_HIL_STATE_DIR``, else ``$XDG_RUNTIME_DIR/tiva-hil``, else
 ``~/.local/state/tiva-hil``.
@@ -27,11 +29,13 @@ from typing import Final
 from protocols.errors import TivaHilError
 
 __all__ = [
+    "HUB_PROOF_HEADER",
     "NONCE_HEADER",
     "PROOF_HEADER",
     "HubAuthError",
     "client_headers",
     "create_secret",
+    "hub_proof",
     "proof",
     "read_secret",
     "read_secret_file",
@@ -43,6 +47,8 @@ __all__ = [
 
 NONCE_HEADER: Final = "X-Tiva-Hil-Nonce"
 PROOF_HEADER: Final = "X-Tiva-Hil-Proof"
+#: the hub's answer in its 101 response: HMAC-SHA256(secret, "hub " + the client's nonce)
+HUB_PROOF_HEADER: Final = "X-Tiva-Hil-Hub-Proof"
 SECRET_BYTES: Final = 32
 
 
@@ -126,6 +132,12 @@ def remove_secret(port: int) -> None:
 def proof(secret: bytes, nonce: str) -> str:
     """HMAC-SHA256 of the nonce under the secret, hex."""
     return hmac.new(secret, nonce.encode("ascii"), hashlib.sha256).hexdigest()
+
+
+def hub_proof(secret: bytes, nonce: str) -> str:
+    """The hub's proof to a client that sent ``nonce``: that it is the hub of the secret file,
+    not a process that took the port first (keyed apart from the client's own proof)."""
+    return proof(secret, "hub " + nonce)
 
 
 def client_headers(port: int) -> dict[str, str]:

@@ -148,7 +148,7 @@ def secure_dbc_text() -> str:
         version=f"{classic.version} secure profile S1",
         dbc_specifics=specifics,
     )
-    return db.as_dbc_string()
+    return db.as_dbc_string().replace("\r\n", "\n")
 
 
 def load_secure_dbc() -> cantools.database.can.Database:

@@ -403,6 +403,63 @@ def run_session(controller: str, minutes: float, inject: bool) -> None:
     (out / "exit_codes.json").write_text(json.dumps(exit_codes))
 
 
+#: the secure session: PID, simulated minutes, the rogue's attack and its start (s)
+SECURE_SESSION: Final = ("pid", 1.0, "takeover", 20.0)
+ROGUE: Final = REPO / "tests" / "rogue_node.py"
+
+
+def role_secure_session() -> None:
+    """A lockstep session of the secure profile on vcan0 (CAN FD, MTU 72), keyed by a 0600 file
+    of the guest, while the rogue node (``tests/rogue_node.py``: python-can's own SocketCAN
+    bus, the DBC, no key) takes over the propofol pump's PUMP_CMD stream; captured by candump.
+
+    Leaves ``$TIVA_HIL_VM_OUT/secure/``: the processes' folders and logs, ``candump.log``,
+    ``rogue.json``, ``exit_codes.json`` and a copy of the key (``key.hex``, for the host's
+    independent MAC check).
+    """
+    import os
+    import signal
+
+    from bridge.secure_bus import create_key_file
+
+    controller, minutes, attack, at_s = SECURE_SESSION
+    out = _vm_out() / "secure"
+    out.mkdir(parents=True)
+    key_file = Path("/tmp/tiva-can.key")  # the guest's own file system: mode and owner hold
+    key = create_key_file(key_file)
+    (out / "key.hex").write_text(key.hex())
+    secure = ["--can-profile", "secure", "--key-file", str(key_file)]
+    with _open_vcan() as bus:
+        dump = _start_candump(out / "candump.log", bus)
+        rogue = subprocess.Popen(
+            [
+                *(sys.executable, str(ROGUE), "--interface", "socketcan", "--channel", VCAN),
+                *("--attack", attack, "--at-s", str(at_s), "--for-s", "600"),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=(out / "rogue.log").open("w"),
+            text=True,
+        )
+        assert rogue.stdout is not None and rogue.stdout.readline().strip() == "READY"
+        commands = session_commands(controller, minutes, out)
+        processes = {
+            name: subprocess.Popen(
+                [*argv[: argv.index("--can-profile")], *secure],
+                stdout=(out / f"{name}.log").open("w"),
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                env={**os.environ},
+            )
+            for name, argv in commands.items()
+        }
+        exit_codes = {name: p.wait(timeout=900) for name, p in processes.items()}
+        rogue.send_signal(signal.SIGTERM)
+        output, _ = rogue.communicate(timeout=GUARD_S)
+        (out / "rogue.json").write_text(output.strip().splitlines()[-1])
+        _stop_candump(dump, out / "candump.log", bus)
+    (out / "exit_codes.json").write_text(json.dumps(exit_codes))
+
+
 #: the stream the injector disturbs (monitor values the controller records, not its input)
 INJECT_COB_ID: Final = COB_BIS_PROC2
 #: BIS_PROC2 frames to let pass before injecting
@@ -541,6 +598,8 @@ def guest_main(argv: Sequence[str]) -> int:
         role_reference(args[0])
     elif role == "inject":
         role_inject()
+    elif role == "secure-session":
+        role_secure_session()
     else:
         raise SystemExit(f"role: {role!r} is not a role of this module")
     return 0
@@ -573,6 +632,7 @@ def vm_commands() -> tuple[VmCommand, ...]:
     return (
         *guest_commands(["checks"], timeout_s=900.0),
         *guest_commands(["sessions"], timeout_s=1500.0),
+        *guest_commands(["secure-session"], timeout_s=900.0),
         *guest_commands(["reference", json.dumps(covariates)], timeout_s=1500.0, background=True),
     )
 
@@ -856,6 +916,56 @@ kernel/net/can/can-raw.ko: kernel/net/can/can.ko
 kernel/drivers/net/can/dev/can-dev.ko:
 kernel/drivers/net/can/vcan.ko: kernel/drivers/net/can/dev/can-dev.ko
 """.replace(" \\\n", " ")
+
+
+def test_a_secure_session_on_vcan0_refuses_a_rogue_stock_client(sessions_out: Path) -> None:
+    """The secure profile on a real kernel's vcan0 (CAN FD): the session runs to its end while a
+    rogue process with python-can's own SocketCAN bus takes over the propofol pump's stream;
+    every rogue frame is refused (counted by reason), the pump delivers only what the controller
+    commanded, and every frame the session's processes sent verifies with the key, recomputed
+    with the `cryptography` package alone from the candump capture."""
+    import can
+    from cryptography.hazmat.primitives.ciphers import algorithms
+    from cryptography.hazmat.primitives.cmac import CMAC
+
+    out = sessions_out / "secure"
+    exit_codes = json.loads((out / "exit_codes.json").read_text())
+    assert exit_codes == {"controller": 0, "emulator": 0}, (out / "emulator.log").read_text()
+    rogue = json.loads((out / "rogue.json").read_text())
+    assert rogue["sent"]["classic"] > 0 and rogue["sent"]["forged"] > 0, rogue
+    summary = json.loads((out / "emulator" / "emulator_summary.json").read_text())
+    security = summary["security"]
+    assert {"not-secured", "bad-mac"} <= set(security["refused_by_reason"]), security
+    assert security["refused"] == rogue["sent"]["classic"] + rogue["sent"]["forged"]
+    assert "SEQUENCE" not in summary["bad_frames"] and summary["dropped_pump_commands"] == 0
+    # the pump delivered what the controller commanded, tick by tick (a command acts at the
+    # next tick in lockstep)
+    commanded = [
+        int(r["propofol_rate_ul_h"]) for r in _rows(out / "controller" / "controller_steps.csv")
+    ]
+    delivered = [int(r["propofol_rate_ul_h"]) for r in _rows(out / "emulator" / "emulator.csv")]
+    assert delivered[1:] == commanded[:-1] and max(commanded) < 1_200_000
+    key = bytes.fromhex((out / "key.hex").read_text())
+    fv: dict[int, int] = {}
+    verified = rogue_frames = 0
+    for msg in can.LogReader(out / "candump.log"):
+        data = bytes(msg.data)
+        if msg.arbitration_id in (MARK_START, MARK_END):
+            continue
+        if not msg.is_fd or len(data) != 20:
+            rogue_frames += 1  # the rogue's classic frames
+            continue
+        cob_id, n = msg.arbitration_id, data[8]
+        expected = fv.get(cob_id, 0) + 1
+        cmac = CMAC(algorithms.AES(key))
+        cmac.update(cob_id.to_bytes(2, "big") + data[:n] + expected.to_bytes(8, "big"))
+        if data[12:] == cmac.finalize()[:8]:
+            fv[cob_id] = expected
+            verified += 1
+        else:
+            rogue_frames += 1  # a forged one
+    assert rogue_frames == rogue["sent"]["classic"] + rogue["sent"]["forged"]
+    assert verified > 60 * 10 and {0x010, 0x221, 0x701, 0x1B0} <= set(fv)
 
 
 def test_the_insmod_order_puts_every_dependency_first() -> None:

@@ -428,7 +428,8 @@ if [ -f /mnt{GUEST_IO_DIR}/writable ]; then
   mkdir -p "/mnt$out" && mount -t 9p -o {ninep},rw vmout "/mnt$out" || fail "mount $out"
 fi
 ip link set lo up
-ip link add dev {VCAN} type vcan && ip link set {VCAN} up || fail "{VCAN} up"
+ip link add dev {VCAN} type vcan && ip link set {VCAN} mtu 72 && ip link set {VCAN} up \
+  || fail "{VCAN} up (CAN FD MTU)"
 echo "{MARKER} ready $(uname -r)"
 chroot /mnt /bin/sh {GUEST_IO_DIR}/runner.sh
 echo "{MARKER} done $?"

@@ -137,3 +137,39 @@ def test_the_proof_is_bound_to_its_nonce() -> None:
     secret = secrets.token_bytes(32)
     assert proof(secret, "a") != proof(secret, "b")
     assert proof(secret, "a") != proof(secrets.token_bytes(32), "a")
+
+
+def test_the_hub_proves_itself_and_an_impostor_on_its_port_is_refused(
+    hub: Hub, tmp_path: Path
+) -> None:
+    """A stock python-can-remote server that took a port first (the impostor) answers the
+    handshake, but cannot prove the hub's secret: our client refuses it before sending a frame.
+    The real hub's 101 carries the proof."""
+    import threading
+
+    from can_remote.server import RemoteServer
+
+    from bridge.hub_auth import HUB_PROOF_HEADER, hub_proof, write_secret_file
+
+    conn = http.client.HTTPConnection("127.0.0.1", hub.port, timeout=5)
+    headers = _handshake(client_headers(hub.port))
+    conn.request("GET", "/", headers=headers)
+    response = conn.getresponse()
+    assert response.status == 101
+    expected = hub_proof(read_secret(hub.port), headers[NONCE_HEADER])
+    assert response.getheader(HUB_PROOF_HEADER) == expected
+    conn.close()
+
+    impostor = RemoteServer("127.0.0.1", 0, channel="impostor", interface="virtual")
+    port = impostor.server_address[1]
+    thread = threading.Thread(target=impostor.serve_forever, daemon=True)
+    thread.start()
+    try:
+        # the client finds a secret file for that port (left by a killed hub, or planted)
+        write_secret_file(secret_path(port), secrets.token_bytes(32))
+        with pytest.raises(can.CanInitializationError, match="did not prove the hub's secret"):
+            open_bus("remote", f"ws://127.0.0.1:{port}/")
+    finally:
+        impostor.shutdown()
+        impostor.server_close()
+        thread.join(5)

@@ -930,7 +930,11 @@ def test_clear_alarm_with_nothing_to_clear_is_accepted() -> None:
 
 
 def test_emcy_table_lists_every_code() -> None:
-    assert set(EMCY_CODES) == set(EmcyCode) - {EmcyCode.BIS_INVALID_OR_STALE}
+    # the codes the pump model raises: not the controller's, not the secure profile's (its bus)
+    assert set(EMCY_CODES) == set(EmcyCode) - {
+        EmcyCode.BIS_INVALID_OR_STALE,
+        EmcyCode.SECURITY_REFUSED,
+    }
     assert (EmcyCode.NO_ERROR, EmcyCode.HEARTBEAT, EmcyCode.COMMAND_REJECTED) == (0, 0x8130, 0xFF01)
     assert len({int(c) for c in EmcyCode}) == len(EmcyCode)
 

@@ -20,7 +20,7 @@ def _folder(
     controller: dict[str, object] | None = None,
     emulator: dict[str, object] | None = None,
 ) -> Path:
-    (tmp_path / "controller").mkdir()
+    (tmp_path / "controller").mkdir(parents=True)
     (tmp_path / "emulator").mkdir()
     (tmp_path / "controller" / "controller_events.csv").write_text(EVENTS_HEADER + events)
     (tmp_path / "controller" / "controller.json").write_text(
@@ -112,3 +112,45 @@ def test_an_empty_folder_is_an_error_not_a_crash(tmp_path: Path) -> None:
     verdict = session_verdict(tmp_path, 600.0, {"controller": 0, "emulator": 0})
     assert verdict.outcome is Outcome.ERROR and verdict.simulated_s is None
     assert verdict.as_json()["complete"] is False
+
+
+REFUSED = {
+    "security": {
+        "profile": "secure",
+        "refused": 3,
+        "refused_by_reason": {"bad-mac": 1, "not-secured": 2},
+        "first_refusal": {"t_s": 31.0, "cob_id": "0x221", "reason": "not-secured"},
+    }
+}
+
+
+def test_refused_frames_are_a_security_event_naming_each_process(tmp_path: Path) -> None:
+    controller = {
+        "security": {**REFUSED["security"], "refused": 1, "refused_by_reason": {"bad-mac": 1}}
+    }
+    verdict = session_verdict(_folder(tmp_path, controller=controller, emulator=REFUSED), 600.0, OK)
+    assert verdict.outcome is Outcome.SECURITY_EVENT and verdict.outcome.exit_code == 5
+    assert verdict.complete
+    assert verdict.cause == (
+        "4 frames refused by the secure profile: emulator 3 (1 bad-mac, 2 not-secured); "
+        "controller 1 (1 bad-mac); the first at t = 31.0 s on 0x221: not-secured"
+    )
+    assert verdict.as_json()["refused_frames"] == {"emulator": 3, "controller": 1}
+
+
+def test_a_safety_event_comes_first_and_other_outcomes_name_the_refusals(tmp_path: Path) -> None:
+    events = "40.0,safety-rate-mismatch,0x21,reported 1200000 uL/h > commanded 0 uL/h\n"
+    first = session_verdict(_folder(tmp_path / "a", events=events, emulator=REFUSED), 600.0, OK)
+    assert first.outcome is Outcome.SAFETY_EVENT
+    assert "3 frames refused by the secure profile: emulator 3" in first.cause
+    lost = session_verdict(
+        _folder(tmp_path / "b", emulator=REFUSED), 600.0, {"controller": -9, "emulator": 3}
+    )
+    assert lost.outcome is Outcome.PEER_LOST
+    assert lost.cause.startswith("the controller was killed by SIGKILL; 3 frames refused")
+
+
+def test_a_classic_session_has_no_refusals(tmp_path: Path) -> None:
+    classic = {"security": {"profile": "classic"}}
+    verdict = session_verdict(_folder(tmp_path, emulator=classic), 600.0, OK)
+    assert verdict.outcome is Outcome.COMPLETED and verdict.refused_frames == {}
