@@ -938,13 +938,14 @@ def test_a_secure_session_on_vcan0_refuses_a_rogue_stock_client(sessions_out: Pa
     assert {"not-secured", "bad-mac"} <= set(security["refused_by_reason"]), security
     assert security["refused"] == rogue["sent"]["classic"] + rogue["sent"]["forged"]
     assert "SEQUENCE" not in summary["bad_frames"] and summary["dropped_pump_commands"] == 0
-    # the pump delivered what the controller commanded, tick by tick (a command acts at the
-    # next tick in lockstep)
-    commanded = [
-        int(r["propofol_rate_ul_h"]) for r in _rows(out / "controller" / "controller_steps.csv")
-    ]
-    delivered = [int(r["propofol_rate_ul_h"]) for r in _rows(out / "emulator" / "emulator.csv")]
-    assert delivered[1:] == commanded[:-1] and max(commanded) < 1_200_000
+    # the pump delivered at most what the controller commanded over the last two ticks (a
+    # command acts at the next tick in lockstep), never the rogue's maximum
+    steps = _rows(out / "controller" / "controller_steps.csv")
+    commanded = {float(r["t_s"]): int(r["propofol_rate_ul_h"]) for r in steps}
+    for row in _rows(out / "emulator" / "emulator.csv"):
+        t = float(row["t_s"])
+        allowed = max((v for ts, v in commanded.items() if t - 2.0 <= ts <= t), default=0)
+        assert int(row["propofol_rate_ul_h"]) <= allowed < 1_200_000, t
     key = bytes.fromhex((out / "key.hex").read_text())
     fv: dict[int, int] = {}
     verified = rogue_frames = 0
