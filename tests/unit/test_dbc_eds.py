@@ -22,11 +22,37 @@ from protocols.descriptions import (
 )
 from protocols.e2e_p11 import e2e_protect
 from protocols.errors import DecodeError
-from protocols.frames import PumpCmd, PumpCommand, decode
+from protocols.frames import (
+    Emcy,
+    Heartbeat,
+    Nmt,
+    NmtCommand,
+    NmtState,
+    PumpCmd,
+    PumpCommand,
+    decode,
+)
 from protocols.ids import E2E_COB_IDS, NODE_BIS_MONITOR, PUMP_NODE_IDS
 from tests.unit._protocol_frames import E2E_FRAME_STRATEGIES, e2e_frames, pump_cmds
 
 DB = load_dbc()
+ALL_DEVICE_NODES = (0x21, 0x22, 0x30)
+#: the TIVA-CAN process frames (E2E-protected); the DBC names the CiA 301 frames of the bus too
+E2E_MESSAGES = [m for m in DB.messages if m.frame_id in E2E_COB_IDS]
+#: the CiA 301 frames on our bus (PROTOCOL.md section 1): COB-ID -> DBC name
+CIA_301_FRAMES = {
+    0x000: "NMT",
+    **{
+        0x700 + n: f"HEARTBEAT_{name}"
+        for n, name in ((0x01, "CONTROLLER"), (0x21, "PROPOFOL"), (0x22, "REMIFENTANIL"))
+    },
+    0x730: "HEARTBEAT_BIS_MONITOR",
+    **{
+        base + n: f"{kind}_{name}"
+        for n, name in ((0x21, "PROPOFOL"), (0x22, "REMIFENTANIL"), (0x30, "BIS_MONITOR"))
+        for base, kind in ((0x580, "SDO_TX"), (0x600, "SDO_RX"), (0x080, "EMCY"))
+    },
+}
 E2E_SIGNALS = {"crc": (0, 8), "counter": (8, 4), "data_id_nibble": (12, 4)}
 #: DBC signals whose raw value is a codec field of another name (physical name -> wire name)
 WIRE_NAMES = {
@@ -65,8 +91,8 @@ def _physical_value(frame: Any, data: bytes, signal: str) -> Any:
 
 
 def test_dbc_describes_exactly_the_e2e_frames() -> None:
-    assert {m.frame_id for m in DB.messages} == E2E_COB_IDS
-    for message in DB.messages:
+    assert {m.frame_id for m in E2E_MESSAGES} == E2E_COB_IDS
+    for message in E2E_MESSAGES:
         assert message.length == 8 and not message.is_extended_frame
         for signal in message.signals:
             assert signal.byte_order == "little_endian" and not signal.is_signed
@@ -216,7 +242,7 @@ def test_the_codec_decodes_what_cantools_encodes_over_the_dbc_ranges(
 def _limits() -> list[tuple[int, str, int]]:
     """For every DBC signal whose range does not fill its bits: the raw values just outside."""
     cases = []
-    for message in DB.messages:
+    for message in E2E_MESSAGES:
         for signal in message.signals:
             if signal.name in ("crc", "data_id_nibble"):
                 continue
@@ -244,7 +270,67 @@ def test_dbc_ranges_are_the_codec_ranges(cob_id: int, signal: str, value: int) -
 
 def test_dbc_file_is_loadable_by_plain_cantools() -> None:
     db = cantools.database.load_file(str(DBC))
-    assert len(db.messages) == len(E2E_COB_IDS)
+    assert len(db.messages) == len(E2E_COB_IDS) + len(CIA_301_FRAMES)
+
+
+def test_dbc_names_every_cia_301_frame_of_the_bus() -> None:
+    others = {m.frame_id: m.name for m in DB.messages if m.frame_id not in E2E_COB_IDS}
+    assert others == CIA_301_FRAMES
+    for message in DB.messages:
+        assert not message.is_extended_frame
+        assert len({s.name for s in message.signals}) == len(message.signals)
+
+
+@pytest.mark.parametrize("command", list(NmtCommand), ids=lambda c: c.name)
+@pytest.mark.parametrize("node_id", [0, 0x01, 0x21, 0x22, 0x30, 0x7F], ids=hex)
+def test_cantools_decodes_the_codecs_nmt(command: NmtCommand, node_id: int) -> None:
+    frame = Nmt(command, node_id)
+    decoded = DB.decode_message(frame.cob_id, frame.encode())
+    assert str(decoded["command"]) == command.name and decoded["node_id"] == node_id
+
+
+@pytest.mark.parametrize("state", list(NmtState), ids=lambda s: s.name)
+@pytest.mark.parametrize("node_id", [0x01, 0x21, 0x22, 0x30], ids=hex)
+def test_cantools_decodes_the_codecs_heartbeat(state: NmtState, node_id: int) -> None:
+    frame = Heartbeat(node_id, state)
+    decoded = DB.decode_message(frame.cob_id, frame.encode(), decode_choices=False)
+    assert decoded == {"state": int(state), "reserved": 0}
+
+
+@given(
+    node_id=st.sampled_from(ALL_DEVICE_NODES),
+    error_code=st.integers(0, 0xFFFF),
+    error_register=st.integers(0, 0xFF),
+    manufacturer=st.binary(min_size=5, max_size=5),
+)
+def test_cantools_decodes_the_codecs_emcy(
+    node_id: int, error_code: int, error_register: int, manufacturer: bytes
+) -> None:
+    frame = Emcy(node_id, error_code, error_register, manufacturer)
+    decoded = DB.decode_message(frame.cob_id, frame.encode())
+    assert decoded == {
+        "error_code": error_code,
+        "error_register": error_register,
+        "manufacturer": int.from_bytes(manufacturer, "little"),
+    }
+
+
+@pytest.mark.parametrize("node_id", [0x21, 0x22, 0x30], ids=hex)
+def test_cantools_decodes_an_sdo_upload_request_and_its_response(node_id: int) -> None:
+    request = bytes([0x40, 0x01, 0x20, 0x00, 0, 0, 0, 0])  # upload 0x2001 sub 0
+    response = bytes([0x43, 0x01, 0x20, 0x00]) + (20_000).to_bytes(4, "little")
+    assert DB.decode_message(0x600 + node_id, request) == {
+        "ccs": 0x40,
+        "index": 0x2001,
+        "subindex": 0,
+        "data": 0,
+    }
+    assert DB.decode_message(0x580 + node_id, response) == {
+        "scs": 0x43,
+        "index": 0x2001,
+        "subindex": 0,
+        "data": 20_000,
+    }
 
 
 # --- the EDS files ---------------------------------------------------------------------------
@@ -352,7 +438,7 @@ def test_pdo_mappings_reproduce_the_dbc_layouts(node_id: int) -> None:
     maps = _pdo_maps(node_id, _od(node_id))
     expected = {
         m.frame_id
-        for m in DB.messages
+        for m in E2E_MESSAGES
         if m.senders[0] != "Emulator" and m.frame_id & 0x7F == node_id
     }
     assert {m.cob_id for m in maps} == expected
