@@ -12,6 +12,8 @@ from collections.abc import Sequence
 SUBCOMMAND_MODULES: tuple[str, ...] = (
     "tiva_hil.simulate",
     "tiva_hil.run",
+    "tiva_hil.sessions",
+    "tiva_hil.report",
     "tiva_hil.study",
     "tiva_hil.view",
     "tiva_hil.replay",

@@ -42,6 +42,7 @@ from controllers.registry import CONTROLLER_NAMES
 from patient_emulator.device_faults import DeviceFault
 from patient_emulator.disturbances import PROFILES
 from tiva_hil.session import KILLABLE, SessionConfig, new_session_dir, run_session
+from tiva_hil.sessions import SessionFolderError, load_session, summary_lines
 from tiva_hil.verdict import Outcome
 
 #: the controller of the main job: the MMPC (its lockstep session is bit-identical to the
@@ -254,5 +255,13 @@ def _main(args: argparse.Namespace) -> int:
     print(f"tiva-hil run: {verdict.outcome.value}: {verdict.cause}", file=stream)
     for event in verdict.safety_events[1:]:
         print(f"  t = {event['t_s']} s, {event['node_id']}: {event['kind']}: {event['message']}")
+    try:
+        summary = load_session(out_dir)
+    except SessionFolderError as exc:
+        print(f"tiva-hil run: no summary: {exc}", file=sys.stderr)
+    else:
+        if summary.has_result:
+            for line in summary_lines(summary):
+                print(line)
     print(f"wrote {out_dir}")
     return verdict.outcome.exit_code

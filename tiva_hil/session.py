@@ -38,6 +38,7 @@ instants when the emulator's record is there, stamped k ts_s as in
 from __future__ import annotations
 
 import contextlib
+import copy
 import csv
 import dataclasses
 import datetime as dt
@@ -49,6 +50,7 @@ import os
 import platform
 import select
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -62,7 +64,7 @@ from typing import IO, Any, Final
 import can
 
 from bridge.bus import BusChoice, open_bus, resolve_bus
-from bridge.hub import bus_environment
+from bridge.hub import DEFAULT_HUB_PORT, bus_environment, hub_url
 from bridge.processes.hub import HubProcess
 from controllers.registry import controller_label
 from patient_emulator.models.pk import Covariates
@@ -123,6 +125,8 @@ GATEWAY_MODULE: Final = "bridge.processes.gateway"
 DEADMAN_MS: Final = 3000
 #: how long the emulator and a gateway may take to print READY (ptys, serial start-up), s
 SERIAL_READY_TIMEOUT_S: Final = 30.0
+#: the CAN log stamped with the simulation time (the last SIM_CLOCK), candump format
+BUS_SIM_LOG: Final = "bus_sim.log"
 _VERSIONED: Final = ("tiva-hil", "python-can", "python-can-remote", "canopen", "cantools")
 _VERSIONED_MORE: Final = ("autosar-e2e", "casadi", "numpy", "scipy")
 
@@ -392,6 +396,51 @@ class _Child:
         self._log.close()
 
 
+def _open_can_socket() -> None:
+    """Open and close a raw CAN socket (OSError: the kernel has no SocketCAN)."""
+    af_can = getattr(socket, "AF_CAN", None)
+    if af_can is None:
+        raise OSError("this Python has no AF_CAN socket family (SocketCAN is Linux only)")
+    socket.socket(af_can, socket.SOCK_RAW, socket.CAN_RAW).close()
+
+
+def socketcan_problem(
+    channel: str | None,
+    net_root: Path = Path("/sys/class/net"),
+    can_socket: Callable[[], None] = _open_can_socket,
+) -> str | None:
+    """Why SocketCAN channel ``channel`` cannot carry a session, or None when it can: the
+    kernel has no SocketCAN (``can_socket`` fails), or the channel is not a network interface
+    of this machine, or it is down. ``net_root`` and ``can_socket`` are for tests."""
+    if channel is None:
+        return "no channel given (e.g. --channel vcan0)"
+    try:
+        can_socket()
+    except OSError as exc:
+        return f"this kernel has no SocketCAN (a CAN socket does not open: {exc.strerror or exc})"
+    device = net_root / channel
+    if not device.exists():
+        return (
+            f"no such network interface ({device} does not exist; a virtual one: "
+            f"sudo ip link add dev {channel} type vcan && sudo ip link set {channel} up)"
+        )
+    try:
+        flags = int((device / "flags").read_text(encoding="ascii").strip(), 16)
+    except (OSError, ValueError):
+        return None  # python-can will say what is wrong
+    if not flags & 0x1:  # IFF_UP
+        return f"the interface is down (sudo ip link set {channel} up)"
+    return None
+
+
+def _bus_reason(choice: BusChoice, hub: HubProcess | None) -> str:
+    """Why this bus, naming the hub that was started (its port is chosen when it starts, not
+    the default port the bus resolution names)."""
+    if hub is None:
+        return choice.reason
+    return choice.reason.replace(hub_url(DEFAULT_HUB_PORT), hub.url)
+
+
 def _child_bus(choice: BusChoice, hub: HubProcess | None) -> tuple[list[str], dict[str, str]]:
     """Bus arguments and environment of a child process."""
     env = dict(os.environ)
@@ -493,6 +542,27 @@ class SessionProgress(can.Listener):  # type: ignore[misc]
             pass
 
 
+class SimTimeLog(can.Listener):  # type: ignore[misc]
+    """The session's CAN log stamped with the simulation time: each frame gets the time of the
+    last SIM_CLOCK seen on the bus (0 before the first one), in s; candump ``.log`` format as
+    ``bus.log``, so that ``cantools plot`` shows the session's simulated span."""
+
+    def __init__(self, path: Path) -> None:
+        self._writer = can.CanutilsLogWriter(str(path))
+        self.t_s = 0.0
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if msg.arbitration_id == COB_SIM_CLOCK and not msg.is_extended_id:
+            with contextlib.suppress(DecodeError):
+                self.t_s = max(self.t_s, SimClock.decode(COB_SIM_CLOCK, msg.data).t_s)
+        stamped = copy.copy(msg)
+        stamped.timestamp = self.t_s
+        self._writer.on_message_received(stamped)
+
+    def stop(self) -> None:
+        self._writer.stop()
+
+
 class _KillAt(can.Listener):  # type: ignore[misc]
     """Fault injection: SIGKILL to one process of the session when SIM_CLOCK reaches t."""
 
@@ -570,6 +640,13 @@ def run_session(config: SessionConfig, argv: Sequence[str] | None = None) -> Ses
                     "and cannot join the session's processes; use no interface (the embedded "
                     "hub), 'remote' with a hub, or 'socketcan'"
                 )
+            if choice.interface == "socketcan":
+                problem = socketcan_problem(choice.channel)
+                if problem is not None:
+                    raise RuntimeError(
+                        f"interface 'socketcan', channel {choice.channel!r} ({choice.reason}): "
+                        f"{problem}"
+                    )
             if choice.embedded_hub:
                 hub = stack.enter_context(HubProcess(port=0, log_path=out / "hub.log"))
                 bus_log = open_bus("remote", hub.url)
@@ -578,7 +655,9 @@ def run_session(config: SessionConfig, argv: Sequence[str] | None = None) -> Ses
             stack.callback(bus_log.shutdown)
             writer = can.Logger(str(out / BUS_LOG))
             stack.callback(writer.stop)
-            listeners: list[can.Listener] = [writer]
+            sim_writer = SimTimeLog(out / BUS_SIM_LOG)
+            stack.callback(sim_writer.stop)
+            listeners: list[can.Listener] = [writer, sim_writer]
             if config.progress:
                 listeners.append(stack.enter_context(SessionProgress(config)))
             if config.kill is not None:
@@ -880,7 +959,7 @@ def _write_session_files(
         else {
             "interface": choice.interface,
             "channel": hub.url if hub is not None else choice.channel,
-            "reason": choice.reason,
+            "reason": _bus_reason(choice, hub),
             "hub_started": hub is not None,
         },
         "children": children,

@@ -770,3 +770,27 @@ def test_an_in_process_interface_is_refused_at_once(tmp_path: Path) -> None:
     assert done.returncode == 1
     assert "interface: 'virtual'" in done.stderr and "lives inside one process" in done.stderr
     assert session_json(out)["verdict"]["outcome"] == "error"
+
+
+@pytest.mark.parametrize("channel", ["vcan9", "no-such-can"])
+def test_an_unusable_socketcan_channel_is_refused_at_once_naming_it(
+    tmp_path: Path, channel: str
+) -> None:
+    """This kernel has no SocketCAN, a kernel with it has no such interface: either way the
+    refusal names the interface and the channel, before any process starts."""
+    out = tmp_path / "s"
+    socketcan = ("--interface", "socketcan", "--channel", channel)
+    done = subprocess.run(
+        [*RUN, "--controller", "pid", "--out", str(out), "--no-progress", *socketcan],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 1
+    assert f"interface 'socketcan', channel {channel!r}" in done.stderr, done.stderr
+    assert "Traceback" not in done.stderr and "Errno" not in done.stderr
+    session = session_json(out)
+    assert session["verdict"]["outcome"] == "error"
+    assert f"channel {channel!r}" in session["verdict"]["cause"]
+    assert session["children"] == {}  # nothing was started
+    assert "TT " not in done.stdout  # no result to summarise
