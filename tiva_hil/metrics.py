@@ -302,6 +302,9 @@ class ColumnSummary:
     std: float
     extreme: float
     extreme_kind: str  # "max" or "min"
+    #: patients summarised, and those of them whose value is NaN (the target not reached)
+    n: int = 0
+    not_reached: int = 0
 
 
 def summarize(metrics: Sequence[InductionMetrics]) -> dict[str, ColumnSummary]:
@@ -320,6 +323,8 @@ def summarize(metrics: Sequence[InductionMetrics]) -> dict[str, ColumnSummary]:
                 std=float(np.nanstd(x, ddof=0)),
                 extreme=float(extreme),
                 extreme_kind=kind,
+                n=int(x.size),
+                not_reached=int(np.count_nonzero(np.isnan(x))),
             )
     return out
 
@@ -332,7 +337,10 @@ def format_number(x: float) -> str:
 
 
 def format_cell(s: ColumnSummary, label_extreme: bool) -> str:
-    """``mean±std (max x)`` (``label_extreme``) or ``mean±std (x)``."""
+    """``mean±std (max x)`` (``label_extreme``) or ``mean±std (x)``; ``not reached n/n`` for a
+    column where no patient has a value (e.g. no patient reached BIS 55 for TT)."""
+    if s.n and s.not_reached == s.n:
+        return f"not reached {s.not_reached}/{s.n}"
     label = f"{s.extreme_kind} " if label_extreme else ""
     return f"{format_number(s.mean)}±{format_number(s.std)} ({label}{format_number(s.extreme)})"
 
@@ -343,14 +351,25 @@ def markdown_table(per_controller: Mapping[str, Sequence[InductionMetrics]]) -> 
     Cell format exactly as the paper prints it: ``1.21±0.25 (max 2.13)`` in the first row (the
     extreme labelled ``max``, or ``min`` for BIS_NADIR), ``2.43±1.27 (7.67)`` in the others;
     numbers by :func:`format_number`. Columns are not padded (the rendered table is the same).
+    A column no patient reached reads ``not reached n/n``. Patients who did not reach a
+    target are left out of its mean, std and extreme, as in the paper; when some did not, a
+    line under the table counts them, per controller and column (``not reached: ...``).
     """
     if not per_controller:
         raise ValueError("per_controller: need at least one controller, got none")
     header = "| controller | " + " | ".join(h for _, h, _ in TABLE_COLUMNS) + " |"
     rule = "|" + "---|" * (len(TABLE_COLUMNS) + 1)
     lines = [header, rule]
+    partly: list[str] = []
     for row, (name, metrics) in enumerate(per_controller.items()):
         summary = summarize(metrics)
         cells = [format_cell(summary[f], label_extreme=row == 0) for f, _, _ in TABLE_COLUMNS]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        partly += [
+            f"{name} {h.removesuffix(' min')} {s.not_reached}/{s.n}"
+            for f, h, _ in TABLE_COLUMNS
+            if 0 < (s := summary[f]).not_reached < s.n
+        ]
+    if partly:
+        lines += ["", "not reached (left out of the cell): " + ", ".join(partly)]
     return "\n".join(lines) + "\n"

@@ -29,6 +29,19 @@ Resumable
     most the patients in flight. ``DIR/study_config.json`` pins the study: a rerun with another
     preset, seed, duration or solver into the same folder is refused.
 
+A folder keeps what it holds
+    ``study_config.json`` also lists the folder's controllers and its population size. A run
+    with other controllers on the same patients adds them: their results are computed, and the
+    table, CSV and figures are rebuilt from every controller of the folder (in the order they
+    came). A run with another population size is refused, naming what differs, unless it takes
+    every controller of the folder along. A controller of the folder whose results are not all
+    there (an interrupted run) is left out of the table and named on stderr.
+
+Progress
+    On a terminal a bar counts the closed loops (one controller on one patient) and their rate
+    in closed loops/s; when stderr is not a terminal (a log), a line at each tenth instead;
+    ``--no-progress``: nothing.
+
 Outputs (in DIR)
     ``metrics.csv`` (one row per controller and patient), ``table.md`` (the paper's Table III
     format, :func:`tiva_hil.metrics.markdown_table`), ``bis_mean_std.png`` (mean BIS +- std per
@@ -56,10 +69,10 @@ import sys
 import tempfile
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from importlib import metadata
 from pathlib import Path
-from typing import Any, Literal
+from typing import IO, Any, Literal, Protocol
 
 import numpy as np
 
@@ -342,6 +355,54 @@ def _pin_config(out: Path, config: StudyConfig) -> None:
     path.write_text(json.dumps(wanted, indent=2) + "\n")
 
 
+def _folder_study(out: Path) -> tuple[list[str], int | None]:
+    """The controllers a study folder holds (in the order of its table) and its population
+    size, as its ``study_config.json`` pins them; a folder of an earlier version without them:
+    the controllers of its ``study.json`` or of its result folders, the size unknown."""
+    found = json.loads((out / CONFIG_FILE).read_text()) if (out / CONFIG_FILE).exists() else {}
+    if isinstance(found.get("controllers"), list):
+        patients = found.get("patients")
+        return [str(c) for c in found["controllers"]], int(patients) if patients else None
+    info = out / "study.json"
+    if info.exists():
+        listed = json.loads(info.read_text()).get("controllers")
+        if isinstance(listed, list):
+            return [str(c) for c in listed], None
+    results = out / RESULTS_DIR
+    names = sorted(p.name for p in results.iterdir() if p.is_dir()) if results.is_dir() else []
+    return names, None
+
+
+def _join_folder(
+    out: Path, controllers: Sequence[str], n_patients: int
+) -> tuple[tuple[str, ...], int]:
+    """The controllers and the population size of the folder's table once this run is in it:
+    the folder's controllers, then this run's new ones. A run adds controllers to the same
+    population, or extends every controller of the folder to a larger one; one that would
+    leave some of the folder's controllers with another population is refused, naming them.
+    """
+    held, held_patients = _folder_study(out)
+    left_out = [c for c in held if c not in controllers]
+    if held_patients is not None and n_patients != held_patients and left_out:
+        raise StudyError(
+            f"out: {out} holds a study of patients = {held_patients} "
+            f"(controllers {','.join(held)}), this run has patients = {n_patients} and not "
+            f"{','.join(left_out)}; add controllers with --patients {held_patients}, or run "
+            f"--controllers {','.join([*held, *(c for c in controllers if c not in held)])} to "
+            "change the population of all of them, or use another folder"
+        )
+    joined = (*held, *(c for c in controllers if c not in held))
+    patients = n_patients if not left_out or held_patients is None else held_patients
+    return joined, patients
+
+
+def _write_folder_study(out: Path, controllers: Sequence[str], n_patients: int) -> None:
+    path = out / CONFIG_FILE
+    pinned = json.loads(path.read_text())
+    pinned.update(controllers=list(controllers), patients=n_patients)
+    path.write_text(json.dumps(pinned, indent=2) + "\n")
+
+
 def _warm_solvers(config: StudyConfig, controllers: Sequence[str]) -> None:
     """Build each MPC's solver once here, so that its compiled library is on disk before the
     workers start (they load it instead of compiling it, concurrently)."""
@@ -364,14 +425,69 @@ def _single_threaded_blas_in_children() -> Iterator[None]:
             os.environ.pop("OPENBLAS_NUM_THREADS", None)
 
 
+class _Progress(Protocol):
+    def update(self) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class _ProgressLines:
+    """Progress for a log (stderr not a terminal): one line at each tenth of the closed loops
+    and at least every ``every_s`` of wall time, none on the way between."""
+
+    def __init__(self, total: int, stream: IO[str], every_s: float = 60.0) -> None:
+        self._total, self._stream, self._every_s = total, stream, every_s
+        self._done, self._start = 0, time.monotonic()
+        self._last_line = self._start
+        self._next = max(1, math.ceil(total / 10))
+
+    def update(self) -> None:
+        self._done += 1
+        now = time.monotonic()
+        last = self._done == self._total
+        if last or self._done >= self._next or now - self._last_line >= self._every_s:
+            while self._next <= self._done:
+                self._next += max(1, math.ceil(self._total / 10))
+            self._last_line = now
+            elapsed = now - self._start
+            rate = self._done / elapsed if elapsed > 0 else math.inf
+            print(
+                f"study: {self._done}/{self._total} closed loops, {elapsed:.0f} s, "
+                f"{rate:.2f} closed loops/s",
+                file=self._stream,
+                flush=True,
+            )
+
+    def close(self) -> None:
+        pass
+
+
+def study_progress(total: int, enabled: bool, stream: IO[str] | None = None) -> _Progress:
+    """The study's progress on ``stream`` (default stderr): a bar on a terminal, lines now and
+    then in a log (:class:`_ProgressLines`, no carriage returns), nothing when not ``enabled``;
+    counted in closed loops (one controller on one patient)."""
+    from tqdm import tqdm
+
+    stream = sys.stderr if stream is None else stream
+    if enabled and not stream.isatty():
+        return _ProgressLines(total, stream)
+    return tqdm(  # type: ignore[no-any-return]
+        total=total,
+        desc="study",
+        unit=" closed loops",
+        file=stream,
+        disable=not enabled,
+        bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} closed loops "
+        "[{elapsed}<{remaining}, {rate_noinv_fmt}]",
+    )
+
+
 def _execute(
     config: StudyConfig, tasks: list[tuple[str, int]], out: Path, jobs: int, progress: bool
 ) -> dict[str, list[tuple[float, float]]]:
     """Run the tasks; per controller, the (wall, CPU) time in s of each computed patient."""
-    from tqdm import tqdm
-
     walls: dict[str, list[tuple[float, float]]] = {}
-    bar = tqdm(total=len(tasks), desc="study", unit="patient", disable=not progress)
+    bar = study_progress(len(tasks), progress)
     try:
         if jobs == 1:
             for controller, index in tasks:
@@ -495,6 +611,10 @@ class StudyOutcome:
     skipped: int
     wall_s: float
     paths: tuple[Path, ...]
+    #: the controllers of the table (the folder's, with this run's)
+    controllers: tuple[str, ...] = ()
+    #: the folder's controllers left out of the table: how many of their results are missing
+    incomplete: dict[str, int] = field(default_factory=dict)
 
 
 def run_study(
@@ -529,6 +649,7 @@ def run_study(
     if out.exists() and not out.is_dir():
         raise StudyError(f"out: {out} exists and is not a folder")
     _pin_config(out, config)
+    table_controllers, table_patients = _join_folder(out, controllers, n_patients)
 
     # patient-major order: every controller progresses together (and the load is balanced)
     todo = [
@@ -544,9 +665,19 @@ def run_study(
     walls = _execute(config, todo, out, jobs, progress)
     run_s = time.perf_counter() - run_start
 
-    by_controller = {
-        c: [load_result(result_path(out, c, i)) for i in range(n_patients)] for c in controllers
+    _write_folder_study(out, table_controllers, table_patients)
+    missing = {
+        c: n
+        for c in table_controllers
+        if (n := sum(1 for i in range(table_patients) if not result_path(out, c, i).exists()))
     }
+    by_controller = {
+        c: [load_result(result_path(out, c, i)) for i in range(table_patients)]
+        for c in table_controllers
+        if c not in missing
+    }
+    if not by_controller:
+        raise StudyError(f"out: {out}: no controller has all its {table_patients} results")
     table = markdown_table(
         {controller_label(c): [r.metrics for r in rs] for c, rs in by_controller.items()}
     )
@@ -558,12 +689,13 @@ def run_study(
     info = {
         "command_line": list(command_line) if command_line is not None else sys.argv,
         "config": asdict(config),
-        "controllers": list(controllers),
-        "patients": n_patients,
+        "controllers": list(table_controllers),
+        "patients": table_patients,
+        "incomplete": missing,
         "jobs": jobs,
         "link": config.link,
         "controller_preset": config.controller_preset,
-        "population_presets": {c: config.population_preset(c) for c in controllers},
+        "population_presets": {c: config.population_preset(c) for c in table_controllers},
         "versions": _versions(),
         "timings": {
             "wall_s": wall_s,
@@ -583,6 +715,7 @@ def run_study(
     # the earlier runs into this folder (a resumed study) keep their command lines and timings
     earlier = json.loads(info_path.read_text()).get("runs", []) if info_path.exists() else []
     this_run = {k: info[k] for k in ("command_line", "jobs", "timings", "load_average_1_5_15_min")}
+    this_run["controllers"] = list(controllers)
     info["runs"] = [*earlier, this_run]
     info_path.write_text(json.dumps(info, indent=2) + "\n")
     return StudyOutcome(
@@ -591,6 +724,8 @@ def run_study(
         skipped=skipped,
         wall_s=wall_s,
         paths=(csv_path, table_path, *figures, info_path),
+        controllers=tuple(by_controller),
+        incomplete=missing,
     )
 
 
@@ -694,6 +829,12 @@ def _main(args: argparse.Namespace) -> int:
         print(f"tiva-hil study: error: {exc}", file=sys.stderr)
         return 2
     print(outcome.table, end="")
+    for name, n in outcome.incomplete.items():
+        print(
+            f"tiva-hil study: {name} is in {args.out} but not in its table: {n} of its results "
+            f"are missing (run again with --controllers {name} to complete them)",
+            file=sys.stderr,
+        )
     print(
         f"{outcome.computed} computed, {outcome.skipped} reused, {outcome.wall_s:.1f} s; "
         f"outputs in {args.out}"

@@ -209,6 +209,9 @@ def test_aggregation_hand_example_with_nans() -> None:
         "| 1.5±0.5 (max 2.0) | 1.67±2.36 (max 5.0) |\n"
         "| MMPC | 3.0±0.5 (3.5) | 48.5±0.5 (48.0) | 3.0±0.0 (3.0) | 2.25±0.25 (2.5) "
         "| 0.0±0.0 (0.0) |\n"
+        "\n"
+        "not reached (left out of the cell): PID TT 1/3, PID ST10 1/3, PID ST20 1/3, "
+        "MMPC ST10 1/2\n"
     )
 
 
@@ -221,6 +224,18 @@ def test_aggregation_all_nan_column_and_number_format() -> None:
     assert format_number(-0.001) == "0.0"
     with pytest.raises(ValueError, match="metrics"):
         summarize([])
+
+
+def test_a_target_no_patient_reached_reads_not_reached_k_of_n() -> None:
+    nan = math.nan
+    never = [_m(nan, 70.0, nan, nan), _m(nan, 80.0, nan, nan), _m(nan, 75.0, nan, nan)]
+    table = markdown_table({"PID": [_m(1.0, 50.0, 1.0, 1.0)], "Slow": never})
+    assert "nan" not in table
+    assert table.splitlines()[3] == (
+        "| Slow | not reached 3/3 | 75.0±4.08 (70.0) | not reached 3/3 | not reached 3/3 "
+        "| 0.0±0.0 (0.0) |"
+    )
+    assert len(table.splitlines()) == 4  # every column all or nothing: no line under the table
 
 
 def test_paper_row_format_reproduced() -> None:

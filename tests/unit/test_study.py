@@ -4,6 +4,7 @@ parse, the legacy preset's populations, refusals. Small populations, short induc
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 from dataclasses import asdict
@@ -25,6 +26,7 @@ from tiva_hil.study import (
     parse_controllers,
     result_path,
     run_study,
+    study_progress,
 )
 
 MINUTES = 1.0  # 60 PID steps, 30 MPC steps
@@ -111,11 +113,11 @@ def test_rerun_recomputes_only_the_missing_result(tmp_path: Path) -> None:
     assert (second.computed, second.skipped) == (1, 7)
     assert second.table == first.table
     assert kept.stat().st_mtime_ns == kept_mtime and kept.read_bytes() == kept_bytes
-    # a larger population reuses the first four patients
-    third = run_study(config, ("pid",), 5, tmp_path, progress=False)
-    assert (third.computed, third.skipped) == (1, 4)
+    # a larger population (of every controller of the folder) reuses the first four patients
+    third = run_study(config, ("pid", "nmpc"), 5, tmp_path, progress=False)
+    assert (third.computed, third.skipped) == (2, 8)
     runs = json.loads((tmp_path / "study.json").read_text())["runs"]
-    assert [r["timings"]["computed"] for r in runs] == [8, 1, 1]
+    assert [r["timings"]["computed"] for r in runs] == [8, 1, 2]
 
 
 def test_parallel_workers_give_the_same_results(tmp_path: Path) -> None:
@@ -218,3 +220,99 @@ def test_cli_runs_a_small_study(tmp_path: Path, capsys: pytest.CaptureFixture[st
     assert printed.startswith("| controller | TT min | BIS_NADIR |")
     assert "3 computed, 0 reused" in printed
     assert (tmp_path / "table.md").read_text() in printed
+
+
+def _table_rows(out: Path) -> list[str]:
+    lines = (out / "table.md").read_text().splitlines()[2:]
+    return [line.split(" | ")[0] for line in lines if line.startswith("| ")]
+
+
+def test_another_controller_into_a_study_folder_adds_its_rows(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["study", "--patients", "2", "--seed", "3", "--minutes", "1", "--out", str(tmp_path)]
+    assert cli.main([*args, "--controllers", "pid,nmpc", "--no-progress"]) == 0
+    first = (tmp_path / "table.md").read_text()
+    capsys.readouterr()
+    assert cli.main([*args, "--controllers", "mmpc", "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert _table_rows(tmp_path) == ["| PID", "| NMPC", "| MMPC"]
+    table = (tmp_path / "table.md").read_text()
+    assert table.splitlines()[:4] == first.splitlines()[:4]  # the earlier rows as they were
+    assert table in printed and "2 computed, 0 reused" in printed
+    assert [(r["controller"], r["patient"]) for r in _rows(tmp_path)] == [
+        (c, str(i)) for c in ("pid", "nmpc", "mmpc") for i in range(2)
+    ]
+    info = json.loads((tmp_path / "study.json").read_text())
+    assert info["controllers"] == ["pid", "nmpc", "mmpc"]
+    assert [r["controllers"] for r in info["runs"]] == [["pid", "nmpc"], ["mmpc"]]
+    pinned = json.loads((tmp_path / "study_config.json").read_text())
+    assert (pinned["controllers"], pinned["patients"]) == (["pid", "nmpc", "mmpc"], 2)
+    # a controller run again alone: the table keeps all three
+    assert cli.main([*args, "--controllers", "pid", "--no-progress"]) == 0
+    assert _table_rows(tmp_path) == ["| PID", "| NMPC", "| MMPC"]
+    assert "0 computed, 2 reused" in capsys.readouterr().out
+
+
+def test_another_population_for_part_of_a_study_folder_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["study", "--seed", "3", "--minutes", "1", "--out", str(tmp_path), "--no-progress"]
+    assert cli.main([*args, "--patients", "2", "--controllers", "pid,nmpc"]) == 0
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()}
+    capsys.readouterr()
+    assert cli.main([*args, "--patients", "3", "--controllers", "pid"]) == 2
+    err = capsys.readouterr().err
+    assert (
+        f"tiva-hil study: error: out: {tmp_path} holds a study of patients = 2 (controllers "
+        "pid,nmpc), this run has patients = 3 and not nmpc"
+    ) in err
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()} == before
+    assert not result_path(tmp_path, "pid", 2).exists()
+
+
+def test_a_controller_with_missing_results_is_named_not_tabled(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["study", "--seed", "3", "--minutes", "1", "--out", str(tmp_path), "--no-progress"]
+    assert cli.main([*args, "--patients", "2", "--controllers", "pid,nmpc"]) == 0
+    result_path(tmp_path, "nmpc", 1).unlink()  # as an interrupted run leaves it
+    capsys.readouterr()
+    assert cli.main([*args, "--patients", "2", "--controllers", "pid"]) == 0
+    err = capsys.readouterr().err
+    assert f"nmpc is in {tmp_path} but not in its table: 1 of its results are missing" in err
+    assert _table_rows(tmp_path) == ["| PID"]
+    assert json.loads((tmp_path / "study.json").read_text())["incomplete"] == {"nmpc": 1}
+
+
+def test_progress_in_a_log_is_lines_of_closed_loops(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["study", "--controllers", "pid", "--patients", "12", "--seed", "9", "--minutes", "1"]
+    assert cli.main([*args, "--out", str(tmp_path)]) == 0  # stderr is not a terminal here
+    err = capsys.readouterr().err
+    assert "\r" not in err and "patient/s" not in err
+    lines = err.splitlines()
+    assert lines[0].startswith("study: 2/12 closed loops, ")
+    assert lines[-1].startswith("study: 12/12 closed loops, ")
+    assert all(line.endswith(" closed loops/s") for line in lines)
+    assert len(lines) == 6  # one a sixth (2 of 12 is the first tenth rounded up)
+
+
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_progress_on_a_terminal_is_a_bar_of_closed_loops() -> None:
+    stream = _Terminal()
+    bar = study_progress(3, True, stream)
+    for _ in range(3):
+        bar.update()
+    bar.close()
+    shown = stream.getvalue()
+    assert "\r" in shown and "3/3 closed loops" in shown and " closed loops/s]" in shown
+    assert "patient" not in shown and "it/s" not in shown
+    quiet = _Terminal()
+    study_progress(3, False, quiet).close()
+    assert quiet.getvalue() == ""
