@@ -690,7 +690,9 @@ def run_session(config: SessionConfig, argv: Sequence[str] | None = None) -> Ses
                         EMULATOR_DIR, _emulator_command(config, bus_args), env, out / "emulator.log"
                     )
                 _write_processes(out, hub, controller, emulator)
-                interrupted = _supervise(controller, emulator, interrupt, config.grace_s)
+                interrupted = _supervise(
+                    controller, emulator, interrupt, config.grace_s, also=gateways
+                )
             finally:
                 for child in (emulator, controller, *gateways):
                     if child is not None:
@@ -849,16 +851,22 @@ def _write_processes(
 
 
 def _supervise(
-    controller: _Child, emulator: _Child | None, interrupt: _Interrupt, grace_s: float
+    controller: _Child,
+    emulator: _Child | None,
+    interrupt: _Interrupt,
+    grace_s: float,
+    also: Sequence[_Child] = (),
 ) -> bool:
-    """Wait for both children; returns True if the session was interrupted."""
+    """Wait for both children; returns True if the session was interrupted. An interrupt
+    goes to the children ``also`` (the gateways of a serial session) as well, at the same
+    time: they then take their serial ports closing for the end they are."""
     children = [c for c in (controller, emulator) if c is not None]
     first_exit: float | None = None
     forwarded = False
     while any(c.process.poll() is None for c in children):
         if interrupt.signum is not None and not forwarded:
             forwarded = True
-            for c in children:
+            for c in (*also, *children):
                 c.signal(signal.SIGINT)
         if first_exit is None and any(c.process.poll() is not None for c in children):
             first_exit = time.monotonic()

@@ -54,6 +54,9 @@ logger = logging.getLogger("tiva-emulator")
 #: longest wait for pty input (a face answers as soon as it has some) or a bus poll, s of wall
 #: time
 _POLL_S = 0.02
+#: wall time between the last SIM_CLOCK (FINISHED) and closing the ptys, s: the gateways hear
+#: that the session is over before their ports go, and take the closed port for its end
+_LINGER_S = 0.5
 
 
 class SerialFacesEmulator:
@@ -202,6 +205,7 @@ class SerialFacesEmulator:
             if self.stop_requested.is_set():
                 return EmulatorExit.OK
         ep.send(SimClock(round(self._t * 1000), ClockMode.REAL_TIME, ClockState.FINISHED))
+        self._serve(self._wall() + _LINGER_S, lambda: False)
         return EmulatorExit.OK
 
     def _emit(self) -> None:

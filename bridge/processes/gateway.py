@@ -117,6 +117,7 @@ from protocols.frames import (
     BisProc1,
     BisProc2,
     BisProc3,
+    ClockState,
     Emcy,
     EmcyCode,
     ErrorRegister,
@@ -173,7 +174,8 @@ class GatewayClock:
     SIM_CLOCK is seen (:meth:`on_sim_clock`), the simulation time of the latest one plus the
     scaled wall time since, never more than one tick past it (the emulator's own rule), offset
     so that the time never goes back. Without a SIM_CLOCK for :data:`SIM_CLOCK_LOST_S` it runs
-    free again (continuously)."""
+    free again (continuously). :attr:`finished` once a SIM_CLOCK said the session is over (its
+    devices then go away: a serial port that fails after it is the expected end)."""
 
     def __init__(self, speed: float = 1.0, wall: Callable[[], float] = time.monotonic) -> None:
         if not (math.isfinite(speed) and speed > 0.0):
@@ -183,6 +185,7 @@ class GatewayClock:
         self._wall0 = wall()
         self._sim: tuple[float, float, float] | None = None  # (t_s, wall at it, offset)
         self._last = 0.0
+        self.finished = False
 
     def on_sim_clock(self, t_sim_s: float) -> None:
         """A SIM_CLOCK(t) arrived."""
@@ -194,6 +197,8 @@ class GatewayClock:
         frame = received.frame
         assert isinstance(frame, SimClock)
         self.on_sim_clock(frame.t_s)
+        if frame.state is ClockState.FINISHED:
+            self.finished = True
 
     @property
     def following(self) -> bool:
@@ -416,7 +421,12 @@ class PumpGateway:
         self._hold_stopped = True
         if new:
             t = self.clock()
-            logger.error("node 0x%02X: t = %.3f s: %s", self.node_id, t, text)
+            # after the session's last SIM_CLOCK, or once told to stop, the serial devices go
+            # away: an expected end
+            over = self.clock.finished or self.stop_requested.is_set()
+            level = logging.INFO if over else logging.ERROR
+            end = " (after the end of the session)" if over else ""
+            logger.log(level, "node 0x%02X: t = %.3f s: %s%s", self.node_id, t, text, end)
             self.fault_events.append((t, text))
             if bit is PumpAlarm.COMMAND_TIMEOUT:
                 self._emcy(EmcyCode.HEARTBEAT, ErrorRegister.COMMUNICATION)
@@ -591,7 +601,10 @@ class PumpGateway:
         try:
             self.driver.stop()
         except Ne1000DriverError as exc:
-            logger.warning("node 0x%02X: stop at exit failed: %s", self.node_id, exc)
+            if self.clock.finished or self.stop_requested.is_set():  # the session is over
+                logger.info("node 0x%02X: no stop at exit, port closed: %s", self.node_id, exc)
+            else:
+                logger.warning("node 0x%02X: stop at exit failed: %s", self.node_id, exc)
         self.driver.close()
 
 
@@ -731,7 +744,11 @@ class MonitorGateway:
                 self._pending_wall_s = self.clock.wall()
             except BisCommError as exc:
                 self.port_failed = str(exc)
-                logger.error("node 0x%02X: %s: BIS invalid from now on", self.node_id, exc)
+                self.endpoint.poll(0.0)  # the last SIM_CLOCK may have come meanwhile
+                if self.clock.finished or self.stop_requested.is_set():  # the session is over
+                    logger.info("node 0x%02X: %s, after the end of the session", self.node_id, exc)
+                else:
+                    logger.error("node 0x%02X: %s: BIS invalid from now on", self.node_id, exc)
         now = self.clock()
         if self._pending:
             if (

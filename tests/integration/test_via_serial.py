@@ -40,8 +40,10 @@ from __future__ import annotations
 import csv
 import json
 import math
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -272,3 +274,46 @@ def test_run_command_line_takes_via_and_speed() -> None:
         timeout=60,
     )
     assert bad.returncode == 2 and "speed: '0' must be finite and > 0" in bad.stderr
+
+
+def _problems(log: Path) -> list[str]:
+    return [
+        line
+        for line in log.read_text(encoding="utf-8").splitlines()
+        if " ERROR " in line or " WARNING " in line or "Traceback" in line
+    ]
+
+
+def test_the_end_of_the_session_is_no_error_of_the_bridges(sessions: tuple[Path, Path]) -> None:
+    """The emulator closes its ptys when the session is over: the bridges take that for the
+    end it is (INFO), and only the unplugged pump's failure, a real one, is an ERROR."""
+    _, serial = sessions
+    for name in ("bridge_0x22", "bridge_0x30", "controller"):
+        assert _problems(serial / f"{name}.log") == [], name
+    (injected,) = _problems(serial / "emulator.log")
+    assert "pump 0x21's pty unplugged (fault injection)" in injected
+    (unplugged,) = _problems(serial / "bridge_0x21.log")
+    assert " ERROR node 0x21: " in unplugged and "serial link failed" in unplugged
+
+
+def test_ctrl_c_of_a_serial_session_is_a_clean_end(tmp_path: Path) -> None:
+    out = tmp_path / "s"
+    command = [sys.executable, "-m", "tiva_hil.cli", "run", "--controller", "pid", "--via"]
+    command += ["serial", "--speed", f"{SPEED:g}", "--out", str(out), "--no-progress"]
+    process = subprocess.Popen(
+        command, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    steps = out / "controller" / "controller_steps.csv"
+    deadline = time.monotonic() + SESSION_TIMEOUT_S
+    while not (steps.exists() and len(_rows(steps)) >= 20):
+        assert process.poll() is None and time.monotonic() < deadline, "no 20 ticks"
+        time.sleep(0.1)
+    process.send_signal(signal.SIGINT)
+    stdout, stderr = process.communicate(timeout=SESSION_TIMEOUT_S)
+    assert process.returncode == 130, stdout + stderr
+    assert "Traceback" not in stdout + stderr
+    session = json.loads((out / "session.json").read_text())
+    assert session["verdict"]["outcome"] == "interrupted"
+    for name in ("bridge_0x21", "bridge_0x22", "bridge_0x30", "controller", "emulator"):
+        assert _problems(out / f"{name}.log") == [], name
+        assert session["children"][name]["signals_sent"] == ["SIGINT"], name
