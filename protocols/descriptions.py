@@ -2,7 +2,9 @@
 
 ``tiva_can.dbc`` describes every process frame for cantools (and any CAN tool): signal names
 are the codec's attribute names, scaling gives the protocol's physical values, the E2E CRC and
-counter are plain signals, ``PUMP_CMD`` is multiplexed by ``command``. ``eds/syringe_pump.eds``
+counter are plain signals, ``PUMP_CMD`` is multiplexed by ``command``. It names the CiA 301
+frames of the bus too (NMT, the heartbeats, SDO both ways, EMCY of the devices), so that a
+session's whole CAN log decodes. ``eds/syringe_pump.eds``
 (both pumps; COB-IDs ``$NODEID``-relative) and ``eds/bis_monitor.eds`` describe the devices'
 object dictionaries for canopen; their PDO mappings reproduce the DBC layouts bit for bit.
 """

@@ -363,14 +363,14 @@ def _folder_study(out: Path) -> tuple[list[str], int | None]:
     if isinstance(found.get("controllers"), list):
         patients = found.get("patients")
         return [str(c) for c in found["controllers"]], int(patients) if patients else None
+    listed: list[str] = []
     info = out / "study.json"
     if info.exists():
-        listed = json.loads(info.read_text()).get("controllers")
-        if isinstance(listed, list):
-            return [str(c) for c in listed], None
+        names = json.loads(info.read_text()).get("controllers")
+        listed = [str(c) for c in names] if isinstance(names, list) else []
     results = out / RESULTS_DIR
-    names = sorted(p.name for p in results.iterdir() if p.is_dir()) if results.is_dir() else []
-    return names, None
+    stored = sorted(p.name for p in results.iterdir() if p.is_dir()) if results.is_dir() else []
+    return [*listed, *(c for c in stored if c not in listed)], None
 
 
 def _join_folder(

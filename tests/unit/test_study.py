@@ -316,3 +316,23 @@ def test_progress_on_a_terminal_is_a_bar_of_closed_loops() -> None:
     quiet = _Terminal()
     study_progress(3, False, quiet).close()
     assert quiet.getvalue() == ""
+
+
+def test_a_folder_of_an_earlier_version_keeps_its_controllers(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["study", "--patients", "2", "--seed", "3", "--minutes", "1", "--out", str(tmp_path)]
+    assert cli.main([*args, "--controllers", "nmpc,pid", "--no-progress"]) == 0
+    pinned = json.loads((tmp_path / "study_config.json").read_text())
+    for key in ("controllers", "patients"):  # what an earlier version did not pin
+        del pinned[key]
+    (tmp_path / "study_config.json").write_text(json.dumps(pinned))
+    info = json.loads((tmp_path / "study.json").read_text())
+    info["controllers"] = ["pid"]  # its last run's, not all of the folder's
+    (tmp_path / "study.json").write_text(json.dumps(info))
+    assert cli.main([*args, "--controllers", "pid", "--no-progress"]) == 0
+    assert _table_rows(tmp_path) == ["| PID", "| NMPC"]
+    assert json.loads((tmp_path / "study_config.json").read_text())["controllers"] == [
+        "pid",
+        "nmpc",
+    ]
