@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import math
+import re
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -206,6 +207,26 @@ def _kill_arg(text: str) -> tuple[str, float]:
     return target, t_s
 
 
+#: a Python warning as a child's log has it: ``path:line: CategoryWarning: message``
+_WARNING_LINE = re.compile(r"^\S+:\d+: (\w+Warning): (.+)$")
+
+
+def child_warnings(out: Path) -> list[tuple[str, str]]:
+    """The Python warnings the session's processes wrote to their logs (each once, in order),
+    e.g. an MPC without a C compiler, which runs several times slower: (process, text)."""
+    found: list[tuple[str, str]] = []
+    for name in ("controller", "emulator"):
+        try:
+            lines = (out / f"{name}.log").read_text(encoding="utf-8").splitlines()
+        except OSError:
+            continue
+        for line in lines:
+            match = _WARNING_LINE.match(line)
+            if match and (name, match[2]) not in found:
+                found.append((name, match[2]))
+    return found
+
+
 def _main(args: argparse.Namespace) -> int:
     if args.index is not None and args.seed is None:
         print("tiva-hil run: error: --index: needs --seed (the population)", file=sys.stderr)
@@ -263,5 +284,7 @@ def _main(args: argparse.Namespace) -> int:
         if summary.has_result:
             for line in summary_lines(summary):
                 print(line)
+    for name, warning in child_warnings(out_dir):
+        print(f"tiva-hil run: warning from the {name}: {warning}", file=sys.stderr)
     print(f"wrote {out_dir}")
     return verdict.outcome.exit_code

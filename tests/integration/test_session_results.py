@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import re
 import subprocess
 import sys
@@ -186,3 +187,25 @@ def test_report_names_a_folder_that_is_not_a_session(sessions: dict[str, Any]) -
     assert done.returncode == 2
     assert "tiva-hil report: error: SESSION: empty: is not a session folder" in done.stderr
     assert done.stdout == ""
+
+
+def test_an_mpc_without_a_c_compiler_is_said_at_the_end_of_the_run(tmp_path: Path) -> None:
+    """gcc is a prerequisite of the MPCs' fast solver: without any C compiler (on a PATH of
+    the venv's scripts alone) and with an empty solver cache, the session still runs, and says
+    why it was slow."""
+    env = {k: v for k, v in os.environ.items() if k != "CC"}
+    env |= {"PATH": str(Path(sys.executable).parent), "XDG_CACHE_HOME": str(tmp_path / "cache")}
+    done = subprocess.run(
+        [*TIVA_HIL, "run", "--controller", "nmpc", "--minutes", "0.5", "--out", "s"],
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT_S,
+        cwd=tmp_path,
+        env=env,
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert (
+        "tiva-hil run: warning from the controller: nmpc solver: no C compiler (gcc/cc) found"
+        in done.stderr
+    )
+    assert not list((tmp_path / "cache").rglob("*.so"))  # nothing was compiled
