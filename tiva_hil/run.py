@@ -6,7 +6,8 @@ processes, runs the session for ``--minutes`` of simulated time, stops everythin
 end or on Ctrl-C, and leaves a session folder (default ``sessions/<UTC timestamp>/``):
 
 - ``bus.log``: every frame, candump ``.log`` format (python-can's logger); decodes with
-  ``cantools decode protocols/tiva_can.dbc``;
+  ``cantools decode protocols/tiva_can.dbc``; ``bus_sim.log``: the same frames stamped with
+  the simulation time (for ``cantools plot``);
 - ``controller/``: ``controller_steps.csv`` (one row per tick: BIS, commanded rates in mg/s, ug/s
   and uL/h, diagnostics), ``controller_events.csv``, ``controller.json``;
 - ``emulator/``: the emulator's per-tick record and summary;
@@ -22,7 +23,9 @@ monitor on ptys, each bridged onto the bus by a ``tiva-bridge`` process), in rea
 The session's verdict (:mod:`tiva_hil.verdict`: completed, interrupted, safety event, peer lost
 or error, and its cause in words) is printed and written to ``session.json``; the exit code is
 its :attr:`~tiva_hil.verdict.Outcome.exit_code`: 0 for a completed session, 130 on Ctrl-C, 3 a
-safety event, 4 a peer lost, 1 an error.
+safety event, 4 a peer lost, 1 an error. Then the session's result is printed
+(:func:`tiva_hil.sessions.summary_lines`: TT, BIS_NADIR, ST10, ST20, US, the drugs delivered,
+pump alarms and safety events, the figure), and the warnings its processes logged.
 """
 
 from __future__ import annotations
@@ -47,7 +50,8 @@ from tiva_hil.sessions import SessionFolderError, load_session, summary_lines
 from tiva_hil.verdict import Outcome
 
 #: the controller of the main job: the MMPC (its lockstep session is bit-identical to the
-#: in-process loop; a 10 min session takes about 13 s of wall time here)
+#: in-process loop; a 10 min session takes about 7 s of wall time here once its solver is
+#: compiled, 14 s the first time)
 DEFAULT_CONTROLLER = "mmpc"
 DEFAULT_MINUTES = 10.0
 SESSIONS_DIR = Path("sessions")

@@ -9,7 +9,10 @@ controller as child processes, a CAN log, and the session folder.
    the
    children get the same ``--interface`` / ``--channel`` as the session;
 2. opens a third bus connection that records every frame with python-can's logger
-   (``can.Logger`` -> ``CanutilsLogWriter``: ``bus.log`` in candump ``.log`` format);
+   (``can.Logger`` -> ``CanutilsLogWriter``: ``bus.log`` in candump ``.log`` format), and the
+   same frames stamped with the simulation time of the last SIM_CLOCK (:class:`SimTimeLog`,
+   ``bus_sim.log``); a SocketCAN channel that cannot work is refused first, naming it
+   (:func:`socketcan_problem`);
 3. starts ``tiva-controller`` (``python -m bridge.processes.controller``) and waits for its
    ``READY`` line, then ``tiva-emulator`` (``python -m bridge.processes.emulator``), both with their
    records in subfolders ``controller/`` and ``emulator/`` (their rerun recordings
