@@ -240,10 +240,11 @@ def load_session(path: Path) -> SessionSummary:
 
 
 def metric_text(summary: SessionSummary, field: str) -> str:
-    """A metric as printed: 2 decimals, the unit of a time, "not reached" for a NaN."""
+    """A metric as printed: 2 decimals, the unit of a time, "not reached" for a NaN, "-" for
+    none (a session that did not run)."""
     value = summary.metrics[field]
-    if value is None:
-        return "not reached" if field != "bis_nadir" else "-"
+    if value is None:  # a session that simulated nothing has no metric at all
+        return "not reached" if field != "bis_nadir" and summary.has_result else "-"
     return f"{value:.2f} min" if field.endswith("_min") else f"{value:.2f}"
 
 

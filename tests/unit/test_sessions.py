@@ -81,6 +81,16 @@ def test_drugs_alarm_onsets_and_not_reached_metrics(tmp_path: Path) -> None:
     assert session_line(summary).startswith("s  pid 0.05 min, seed 4 #7: safety-event; TT not")
 
 
+def test_a_session_that_did_not_run_has_no_metrics(tmp_path: Path) -> None:
+    out = tmp_path / "s"
+    out.mkdir()
+    verdict = {"outcome": "error", "cause": "no bus", "safety_events": []}
+    (out / "session.json").write_text(json.dumps({"verdict": verdict, "config": {}}))
+    summary = load_session(out)
+    assert not summary.has_result
+    assert " error; TT - BIS_NADIR - ST10 - ST20 - US -; propofol -," in session_line(summary)
+
+
 def test_a_partial_session_says_so(tmp_path: Path) -> None:
     induction = {"tt_min": 1.5, "bis_nadir": 48.0, "st10_min": 2.0, "st20_min": 1.0, "us": 0.0}
     rows = [(0.0, 97.0, 1.0, 0.5, 0, 0), (1.0, 90.0, 2.0, 0.5, 0, 0)]
