@@ -6,7 +6,8 @@ processes, runs the session for ``--minutes`` of simulated time, stops everythin
 end or on Ctrl-C, and leaves a session folder (default ``sessions/<UTC timestamp>/``):
 
 - ``bus.log``: every frame, candump ``.log`` format (python-can's logger); decodes with
-  ``cantools decode protocols/tiva_can.dbc``;
+  ``cantools decode protocols/tiva_can.dbc``; ``bus_sim.log``: the same frames stamped with
+  the simulation time (for ``cantools plot``);
 - ``controller/``: ``controller_steps.csv`` (one row per tick: BIS, commanded rates in mg/s, ug/s
   and uL/h, diagnostics), ``controller_events.csv``, ``controller.json``;
 - ``emulator/``: the emulator's per-tick record and summary;
@@ -23,7 +24,9 @@ The session's verdict (:mod:`tiva_hil.verdict`: completed, interrupted, safety e
 or error, and its cause in words) is printed and written to ``session.json``; the exit code is
 its :attr:`~tiva_hil.verdict.Outcome.exit_code`: 0 for a completed session, 130 on Ctrl-C, 3 a
 safety event, 4 a peer lost, 5 a security event (frames refused by the secure profile), 1 an
-error.
+error. Then the session's result is printed (:func:`tiva_hil.sessions.summary_lines`: TT,
+BIS_NADIR, ST10, ST20, US, the drugs delivered, pump alarms and safety events, the figure), and
+the warnings its processes logged.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import math
+import re
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -44,10 +48,12 @@ from controllers.registry import CONTROLLER_NAMES
 from patient_emulator.device_faults import DeviceFault
 from patient_emulator.disturbances import PROFILES
 from tiva_hil.session import KILLABLE, SessionConfig, new_session_dir, run_session
+from tiva_hil.sessions import SessionFolderError, load_session, summary_lines
 from tiva_hil.verdict import Outcome
 
 #: the controller of the main job: the MMPC (its lockstep session is bit-identical to the
-#: in-process loop; a 10 min session takes about 13 s of wall time here)
+#: in-process loop; a 10 min session takes about 7 s of wall time here once its solver is
+#: compiled, 14 s the first time)
 DEFAULT_CONTROLLER = "mmpc"
 DEFAULT_MINUTES = 10.0
 SESSIONS_DIR = Path("sessions")
@@ -223,6 +229,26 @@ def _kill_arg(text: str) -> tuple[str, float]:
     return target, t_s
 
 
+#: a Python warning as a child's log has it: ``path:line: CategoryWarning: message``
+_WARNING_LINE = re.compile(r"^\S+:\d+: (\w+Warning): (.+)$")
+
+
+def child_warnings(out: Path) -> list[tuple[str, str]]:
+    """The Python warnings the session's processes wrote to their logs (each once, in order),
+    e.g. an MPC without a C compiler, which runs several times slower: (process, text)."""
+    found: list[tuple[str, str]] = []
+    for name in ("controller", "emulator"):
+        try:
+            lines = (out / f"{name}.log").read_text(encoding="utf-8").splitlines()
+        except OSError:
+            continue
+        for line in lines:
+            match = _WARNING_LINE.match(line)
+            if match and (name, match[2]) not in found:
+                found.append((name, match[2]))
+    return found
+
+
 def _main(args: argparse.Namespace) -> int:
     if args.index is not None and args.seed is None:
         print("tiva-hil run: error: --index: needs --seed (the population)", file=sys.stderr)
@@ -274,5 +300,15 @@ def _main(args: argparse.Namespace) -> int:
     print(f"tiva-hil run: {verdict.outcome.value}: {verdict.cause}", file=stream)
     for event in verdict.safety_events[1:]:
         print(f"  t = {event['t_s']} s, {event['node_id']}: {event['kind']}: {event['message']}")
+    try:
+        summary = load_session(out_dir)
+    except SessionFolderError as exc:
+        print(f"tiva-hil run: no summary: {exc}", file=sys.stderr)
+    else:
+        if summary.has_result:
+            for line in summary_lines(summary):
+                print(line)
+    for name, warning in child_warnings(out_dir):
+        print(f"tiva-hil run: warning from the {name}: {warning}", file=sys.stderr)
     print(f"wrote {out_dir}")
     return verdict.outcome.exit_code
