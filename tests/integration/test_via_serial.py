@@ -157,6 +157,14 @@ def test_the_session_ran_through_the_bridges(sessions: tuple[Path, Path]) -> Non
     boots = [e for e in events if e["kind"] == "boot" and e["node_id"] in ("0x21", "0x22")]
     assert len(boots) == 2
     assert len(_emulator(serial)) == MINUTES * 60 + 1
+    # the gateways are the bridged devices' nodes under the secure profile: every frame of
+    # theirs verified at the controller (which refuses classic ones), none refused
+    assert session["security"]["profile"] == "secure"
+    controller = json.loads((serial / "controller" / "controller.json").read_text())
+    assert controller["security"]["profile"] == "secure"
+    assert controller["security"]["refused"] == 0 and controller["security"]["accepted"] > 1000
+    for name in ("bridge_0x21", "bridge_0x22", "bridge_0x30"):
+        assert "--key-file" in children[name]["command"], name
 
 
 @pytest.mark.parametrize("drug", ["propofol", "remifentanil"])

@@ -184,3 +184,27 @@ def test_profile_arguments(tmp_path: Path, channel: str) -> None:
     with pytest.raises(KeyFileError):
         wrap_secure(inner, missing, "x")
     assert inner._is_shutdown  # not leaked
+
+
+def test_the_hub_carries_secured_can_fd_frames(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """python-can-remote's binary protocol keeps the FD and BRS flags and the 20 bytes."""
+    from bridge.bus import open_bus
+    from bridge.hub import Hub
+
+    monkeypatch.setenv("TIVA_HIL_STATE_DIR", str(tmp_path / "state"))
+    with Hub() as hub:
+        a = SecureBus(open_bus("remote", hub.url), KEY, "a")
+        b = open_bus("remote", hub.url)
+        c = SecureBus(open_bus("remote", hub.url), KEY, "c")
+        try:
+            Endpoint(a).send(PumpCmd.set_rate(0x21, 7, 12_500))
+            wire = b.recv(2.0)
+            assert wire is not None and wire.is_fd and wire.bitrate_switch
+            assert len(wire.data) == 20
+            got = c.recv(2.0)
+            assert got is not None and PumpCmd.decode(0x221, bytes(got.data)).cmd_seq == 7
+        finally:
+            for bus in (a, b, c):
+                bus.shutdown()
