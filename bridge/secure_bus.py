@@ -198,16 +198,11 @@ class SecureBus(can.BusABC):  # type: ignore[misc]
         self.accepted += 1
         if cob_id == COB_SIM_CLOCK:
             self._clock(verified.data)
-        return (
-            can.Message(
-                arbitration_id=cob_id,
-                is_extended_id=False,
-                data=verified.data,
-                timestamp=msg.timestamp,
-                channel=msg.channel,
-            ),
-            False,
-        )
+        # the classic frame, in the message the inner bus made for us (the wire tap is done)
+        msg.data = bytearray(verified.data)
+        msg.dlc = len(verified.data)
+        msg.is_fd = msg.bitrate_switch = False
+        return msg, False
 
     def shutdown(self) -> None:
         if self._is_shutdown:

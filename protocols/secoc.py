@@ -27,8 +27,7 @@ from __future__ import annotations
 
 import enum
 import struct
-from dataclasses import dataclass
-from typing import Final
+from typing import Final, NamedTuple
 
 from cryptography.hazmat.primitives.ciphers import algorithms
 from cryptography.hazmat.primitives.cmac import CMAC
@@ -162,13 +161,18 @@ REASON_CODES: Final = {
 REASONS: Final = {code: status.value for status, code in REASON_CODES.items()}
 
 
-@dataclass(frozen=True)
-class Verified:
+class Verified(NamedTuple):
     """A receiver's verdict on one frame: the classic data if accepted, and the rebuilt FV."""
 
     status: SecOcStatus
     data: bytes | None = None
     fv: int | None = None
+
+
+_NOT_SECURED: Final = Verified(SecOcStatus.NOT_SECURED)
+_MALFORMED: Final = Verified(SecOcStatus.MALFORMED)
+_BAD_MAC: Final = Verified(SecOcStatus.BAD_MAC)
+_ACCEPTED: Final = SecOcStatus.ACCEPTED
 
 
 class SecOcReceiver:
@@ -185,12 +189,13 @@ class SecOcReceiver:
     def verify(self, cob_id: int, secured: bytes, is_fd: bool = True) -> Verified:
         """Check one received frame; only an accepted one moves the state of ``cob_id``."""
         if not is_fd or len(secured) != SECURED_LENGTH:
-            return Verified(SecOcStatus.NOT_SECURED)
-        data = authentic_data(secured)
-        if data is None:
-            return Verified(SecOcStatus.MALFORMED)
+            return _NOT_SECURED
+        n = secured[AUTHENTIC_BYTES]
+        if n > AUTHENTIC_BYTES or secured[n:AUTHENTIC_BYTES] != _PADDING[n:]:
+            return _MALFORMED
+        data = secured[:n]
         sent = int.from_bytes(secured[_FV_AT:_MAC_AT], "little")
-        mac = bytes(secured[_MAC_AT:])
+        mac = secured[_MAC_AT:]
         latest = self._fv.get(cob_id, 0)
         high = latest >> FV_BITS_SENT
         if sent <= latest & _FV_SENT_MASK:
@@ -198,8 +203,8 @@ class SecOcReceiver:
         fv = (high << FV_BITS_SENT) | sent
         if fv <= _FV_MAX and self._key.mac(cob_id, data, fv) == mac:
             self._fv[cob_id] = fv
-            return Verified(SecOcStatus.ACCEPTED, data, fv)
+            return Verified(_ACCEPTED, data, fv)
         older = fv - (1 << FV_BITS_SENT)
         if 1 <= older <= latest and self._key.mac(cob_id, data, older) == mac:
             return Verified(SecOcStatus.REPLAYED, None, older)
-        return Verified(SecOcStatus.BAD_MAC)
+        return _BAD_MAC
