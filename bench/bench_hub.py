@@ -45,8 +45,12 @@ RECV_TIMEOUT_S = 10.0
 ECHO = r"""
 import sys
 import can
-from bridge.bus import open_bus
-with open_bus("remote", sys.argv[1]) as bus:
+if sys.argv[2] == "stock":  # python-can's remote interface, as it is
+    bus = can.Bus(interface="remote", channel=sys.argv[1])
+else:
+    from bridge.bus import open_bus
+    bus = open_bus("remote", sys.argv[1])
+with bus:
     print("CONNECTED", flush=True)
     while True:
         msg = bus.recv(10.0)
@@ -127,7 +131,7 @@ def measure_virtual() -> Result:
 def measure_hub() -> Result:
     with HubProcess() as hub:
         echo = subprocess.Popen(
-            [sys.executable, "-c", ECHO, hub.url], stdout=subprocess.PIPE, text=True
+            [sys.executable, "-c", ECHO, hub.url, "ours"], stdout=subprocess.PIPE, text=True
         )
         try:
             assert echo.stdout is not None
@@ -157,20 +161,6 @@ print(stock.server_address[1], flush=True)
 stock.serve_forever()
 """
 
-#: the stock client of the stock server: python-can's remote interface, as it is
-STOCK_ECHO = r"""
-import sys
-import can
-with can.Bus(interface="remote", channel=sys.argv[1]) as bus:
-    print("CONNECTED", flush=True)
-    while True:
-        msg = bus.recv(10.0)
-        if msg is None or msg.arbitration_id == 0x7FF:
-            break
-        bus.send(can.Message(arbitration_id=msg.arbitration_id + 1, data=msg.data,
-                             is_extended_id=False))
-"""
-
 
 def measure_stock() -> Result:
     """The stock server and stock clients (python-can's ``remote`` interface): what the hub would
@@ -183,7 +173,7 @@ def measure_stock() -> Result:
         assert server.stdout is not None
         url = f"ws://127.0.0.1:{server.stdout.readline().strip()}/"
         echo = subprocess.Popen(
-            [sys.executable, "-c", STOCK_ECHO, url], stdout=subprocess.PIPE, text=True
+            [sys.executable, "-c", ECHO, url, "stock"], stdout=subprocess.PIPE, text=True
         )
         assert echo.stdout is not None
         if echo.stdout.readline().strip() != "CONNECTED":

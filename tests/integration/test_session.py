@@ -416,23 +416,19 @@ def test_real_time_session_needs_no_sim_ack(tmp_path: Path) -> None:
     assert [m for m in messages if m.arbitration_id == 0x221]  # but commands
 
 
+def controller_alone(out: Path, hub: HubProcess, *args: str) -> list[str]:
+    """``tiva-controller`` on ``hub`` (classic: nothing else on the bus to key), no emulator."""
+    return [
+        *(sys.executable, "-m", "bridge.processes.controller", "--out", str(out)),
+        *("--interface", "remote", "--channel", hub.url, "--can-profile", "classic", *args),
+    ]
+
+
 def test_controller_without_an_emulator_gives_up_after_its_start_timeout(
     tmp_path: Path, hub: HubProcess
 ) -> None:
-    bus = ["--interface", "remote", "--channel", hub.url]
     result = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "bridge.processes.controller",
-            "--out",
-            str(tmp_path),
-            *bus,
-            "--can-profile",
-            "classic",
-            "--start-timeout-s",
-            "1",
-        ],
+        controller_alone(tmp_path, hub, "--start-timeout-s", "1"),
         capture_output=True,
         text=True,
         timeout=SESSION_TIMEOUT_S,
@@ -461,18 +457,8 @@ def test_a_controller_that_never_gets_ready_still_leaves_session_json(tmp_path: 
 
 
 def test_sigterm_stops_the_controller_with_its_records(tmp_path: Path, hub: HubProcess) -> None:
-    bus = ["--interface", "remote", "--channel", hub.url]
     process = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "bridge.processes.controller",
-            "--out",
-            str(tmp_path),
-            *bus,
-            "--can-profile",
-            "classic",
-        ],
+        controller_alone(tmp_path, hub),
         stdin=subprocess.DEVNULL,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
