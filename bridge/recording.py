@@ -36,6 +36,7 @@ Entity paths (the constants below, for the blueprint and the tests; the records'
 which the replay maps frames with, name the same)::
 
     bis/true  bis/measured  bis/filtered  bis/reference  bis/target_band     BIS (0-100)
+      (reference: the MPC's internal, offset-corrected one; target_band: 40, 45, 50, 55, 60)
     monitor/bis  monitor/sqi_pct  monitor/bis_valid                          the monitor's output
     patient/propofol/{ce,cp}_ug_ml  patient/remifentanil/{ce,cp}_ng_ml       concentrations
     rates/propofol/{delivered,commanded}_mg_s                                drug rates
@@ -78,6 +79,7 @@ from protocols.session import RRD_FILES
 
 __all__ = [
     "APPLICATION_ID",
+    "BIS_GUIDE_LINES",
     "BIS_TARGET_BAND",
     "DEFAULT_CONNECT_URL",
     "DEFAULT_FLUSH_EVERY_STEPS",
@@ -109,7 +111,7 @@ DEFAULT_FLUSH_EVERY_STEPS: Final = 100
 DEFAULT_FLUSH_INTERVAL_S: Final = 1.0
 #: rerun's default gRPC URL of a viewer on this machine
 DEFAULT_CONNECT_URL: Final = "rerun+http://127.0.0.1:9876/proxy"
-#: the BIS target band of general anaesthesia drawn with the BIS (the paper: target 50)
+#: the BIS band of general anaesthesia (its edges are among :data:`BIS_GUIDE_LINES`)
 BIS_TARGET_BAND: Final = (40.0, 60.0)
 
 Side = Literal["emulator", "controller", "replay"]
@@ -195,51 +197,101 @@ def pump_paths(drug: str) -> _PumpPaths:
     )
 
 
-# series names and colours, logged once (static) by the side that owns the entity
-# (the viewer's theme is dark: "true" and "delivered" are near white)
-_GREY, _WHITE, _BLUE, _ORANGE, _GREEN, _RED, _PURPLE = (
-    (150, 150, 150),
-    (235, 235, 235),
-    (31, 119, 180),
-    (255, 127, 14),
-    (44, 160, 44),
-    (214, 39, 40),
-    (148, 103, 189),
+# series names, colours and widths, logged once (static) by the side that owns the entity.
+# Mid-tone colours read on the viewer's light and dark themes alike; where two series overlay
+# (true and measured BIS without noise), the one below is wide and translucent, the one above
+# thin, so both show.
+Rgba = tuple[int, int, int, int]
+_BLUE: Final[Rgba] = (31, 119, 180, 255)
+_BLUE_WIDE: Final[Rgba] = (31, 119, 180, 120)
+_ORANGE: Final[Rgba] = (230, 115, 0, 255)
+_GREEN: Final[Rgba] = (44, 160, 44, 255)
+_RED: Final[Rgba] = (214, 39, 40, 255)
+_PURPLE: Final[Rgba] = (148, 103, 189, 255)
+_BROWN: Final[Rgba] = (140, 86, 75, 255)
+_PINK: Final[Rgba] = (227, 119, 194, 255)
+_GREY: Final[Rgba] = (127, 127, 127, 255)
+_GREY_WIDE: Final[Rgba] = (127, 127, 127, 150)
+_OLIVE: Final[Rgba] = (158, 150, 30, 255)
+_CYAN: Final[Rgba] = (23, 190, 207, 255)
+#: the BIS guide lines logged on ``bis/target_band`` (one multi-series entity): the 40..60 band
+#: of general anaesthesia, the 45..55 band and the target 50 of the induction study
+BIS_GUIDE_LINES: Final = (40.0, 45.0, 50.0, 55.0, 60.0)
+_GUIDE_NAMES: Final = (
+    "band 40-60: 40",
+    "band 45-55: 45",
+    "target 50",
+    "band 45-55: 55",
+    "band 40-60: 60",
 )
-_STYLE: Final[dict[str, tuple[tuple[str, ...], tuple[int, int, int]]]] = {
-    Paths.BIS_TRUE: (("BIS true",), _WHITE),
-    Paths.BIS_MEASURED: (("BIS measured",), _BLUE),
-    Paths.BIS_FILTERED: (("BIS filtered",), _ORANGE),
-    Paths.BIS_REFERENCE: (("BIS reference",), _PURPLE),
-    Paths.BIS_TARGET_BAND: (("target 40", "target 60"), _GREEN),
-    Paths.MONITOR_BIS: (("monitor BIS",), _BLUE),
-    Paths.MONITOR_SQI_PCT: (("SQI %",), _GREEN),
-    Paths.MONITOR_BIS_VALID: (("BIS valid",), _GREY),
-    Paths.CE_PROPOFOL_UG_ML: (("Ce propofol ug/mL",), _BLUE),
-    Paths.CP_PROPOFOL_UG_ML: (("Cp propofol ug/mL",), _GREY),
-    Paths.CE_REMIFENTANIL_NG_ML: (("Ce remifentanil ng/mL",), _ORANGE),
-    Paths.CP_REMIFENTANIL_NG_ML: (("Cp remifentanil ng/mL",), _GREY),
-    Paths.DELIVERED_PROPOFOL_MG_S: (("propofol delivered mg/s",), _WHITE),
-    Paths.COMMANDED_PROPOFOL_MG_S: (("propofol commanded mg/s",), _BLUE),
-    Paths.DELIVERED_REMIFENTANIL_UG_S: (("remifentanil delivered ug/s",), _WHITE),
-    Paths.COMMANDED_REMIFENTANIL_UG_S: (("remifentanil commanded ug/s",), _ORANGE),
-    Paths.THETA_C50P_TRUE: (("C50p true",), _WHITE),
-    Paths.THETA_C50P_ESTIMATE: (("C50p estimate",), _RED),
-    Paths.THETA_C50R_TRUE: (("C50r true",), _WHITE),
-    Paths.THETA_C50R_ESTIMATE: (("C50r estimate",), _RED),
-    Paths.THETA_GAMMA_TRUE: (("gamma true",), _WHITE),
-    Paths.THETA_GAMMA_ESTIMATE: (("gamma estimate",), _RED),
-    Paths.MODEL_INDEX: (("selected model",), _PURPLE),
-    Paths.STEP_TIME_MS: (("step time ms",), _GREY),
+_GUIDE_COLORS: Final[tuple[Rgba, ...]] = (
+    (205, 150, 30, 255),
+    (110, 175, 110, 255),
+    (20, 120, 20, 255),
+    (110, 175, 110, 255),
+    (205, 150, 30, 255),
+)
+
+
+@dataclass(frozen=True)
+class _Lines:
+    """How one scalar entity's series are drawn: a name, colour and width per series."""
+
+    names: tuple[str, ...]
+    colors: tuple[Rgba, ...]
+    widths: tuple[float, ...] = ()
+
+    def archetype(self) -> rr.SeriesLines:
+        widths = list(self.widths) or [1.5] * len(self.names)
+        return rr.SeriesLines(names=list(self.names), colors=list(self.colors), widths=widths)
+
+
+def _one(name: str, color: Rgba, width: float = 1.5) -> _Lines:
+    return _Lines((name,), (color,), (width,))
+
+
+_STYLE: Final[dict[str, _Lines]] = {
+    Paths.BIS_TRUE: _one("BIS true (patient)", _BLUE_WIDE, 5.0),
+    Paths.BIS_MEASURED: _one("BIS measured (monitor)", _ORANGE, 1.5),
+    Paths.BIS_FILTERED: _one("BIS filtered (controller)", _PURPLE),
+    Paths.BIS_REFERENCE: _one("MPC internal reference (offset-corrected, not the target)", _GREY),
+    Paths.BIS_TARGET_BAND: _Lines(_GUIDE_NAMES, _GUIDE_COLORS, (1.0, 1.0, 2.0, 1.0, 1.0)),
+    Paths.MONITOR_BIS: _one("monitor BIS", _ORANGE),
+    Paths.MONITOR_SQI_PCT: _one("SQI %", _GREEN),
+    Paths.MONITOR_BIS_VALID: _one("BIS valid", _GREY),
+    Paths.CE_PROPOFOL_UG_ML: _one("Ce propofol ug/mL", _BLUE, 2.0),
+    Paths.CP_PROPOFOL_UG_ML: _one("Cp propofol ug/mL", _CYAN),
+    Paths.CE_REMIFENTANIL_NG_ML: _one("Ce remifentanil ng/mL", _RED, 2.0),
+    Paths.CP_REMIFENTANIL_NG_ML: _one("Cp remifentanil ng/mL", _PINK),
+    Paths.DELIVERED_PROPOFOL_MG_S: _one("propofol delivered mg/s (pump)", _GREY_WIDE, 4.0),
+    Paths.COMMANDED_PROPOFOL_MG_S: _one("propofol commanded mg/s", _BLUE),
+    Paths.DELIVERED_REMIFENTANIL_UG_S: _one("remifentanil delivered ug/s (pump)", _GREY_WIDE, 4.0),
+    Paths.COMMANDED_REMIFENTANIL_UG_S: _one("remifentanil commanded ug/s", _RED),
+    Paths.THETA_C50P_TRUE: _one("C50p true (patient) ug/mL", _GREY_WIDE, 4.0),
+    Paths.THETA_C50P_ESTIMATE: _one("C50p estimate (controller) ug/mL", _BLUE),
+    Paths.THETA_C50R_TRUE: _one("C50r true (patient) ng/mL", _GREY_WIDE, 4.0),
+    Paths.THETA_C50R_ESTIMATE: _one("C50r estimate (controller) ng/mL", _RED),
+    Paths.THETA_GAMMA_TRUE: _one("gamma true (patient)", _GREY_WIDE, 4.0),
+    Paths.THETA_GAMMA_ESTIMATE: _one("gamma estimate (controller)", _GREEN),
+    Paths.MODEL_INDEX: _one("selected model (index 0..44)", _PURPLE),
+    Paths.STEP_TIME_MS: _one("step time ms", _GREY),
 }
-for _drug, _color in zip(_DRUGS, (_BLUE, _ORANGE), strict=True):
+for _drug, _color in zip(_DRUGS, (_BLUE, _RED), strict=True):
     _p = pump_paths(_drug)
-    _STYLE[_p.delivered_ml_h] = ((f"{_drug} delivered mL/h",), _WHITE)
-    _STYLE[_p.commanded_ml_h] = ((f"{_drug} commanded mL/h",), _color)
-    _STYLE[_p.reported_ml_h] = ((f"{_drug} reported mL/h",), _GREEN)
-    _STYLE[_p.alarms] = ((f"{_drug} alarm bits",), _color)
-    _STYLE[_p.volume_infused_ml] = ((f"{_drug} infused mL",), _color)
-    _STYLE[_p.syringe_remaining_ml] = ((f"{_drug} syringe mL",), _GREY)
+    _STYLE[_p.delivered_ml_h] = _one(f"{_drug} delivered mL/h", _GREY_WIDE, 4.0)
+    _STYLE[_p.commanded_ml_h] = _one(f"{_drug} commanded mL/h", _color)
+    _STYLE[_p.reported_ml_h] = _one(f"{_drug} reported mL/h", _OLIVE)
+    _STYLE[_p.alarms] = _one(f"{_drug} alarm bits", _color)
+    _STYLE[_p.volume_infused_ml] = _one(f"{_drug} infused mL", _color)
+    _STYLE[_p.syringe_remaining_ml] = _one(f"{_drug} syringe mL", _BROWN)
+#: the pump states' colours in the state timeline: infusing is the normal state (green), an
+#: alarm is red
+_PUMP_STATES: Final = rr.StateConfiguration(
+    values=["INFUSING", "STOPPED", "BOLUS", "ALARM"],
+    labels=["INFUSING", "STOPPED", "BOLUS", "ALARM"],
+    colors=[(60, 160, 90, 255), (150, 150, 150, 255), (31, 119, 180, 255), (214, 39, 40, 255)],
+)
+_STATE_STYLE: Final = {pump_paths(d).state: _PUMP_STATES for d in _DRUGS}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -365,6 +417,7 @@ def _series(
     contents: str | list[str] | None = None,
     *,
     y_range: tuple[float, float] | None = None,
+    legend: rrb.components.Corner2D | None = None,
 ) -> rrb.TimeSeriesView:
     return rrb.TimeSeriesView(
         name=name,
@@ -372,6 +425,7 @@ def _series(
         contents=contents if contents is not None else "$origin/**",
         axis_x=_whole_session(),
         axis_y=None if y_range is None else rrb.ScalarAxis(range=y_range),
+        plot_legend=None if legend is None else rrb.PlotLegend(corner=legend),
     )
 
 
@@ -385,28 +439,44 @@ def _states(name: str, paths: list[str]) -> rrb.StateTimelineView:
     return rrb.StateTimelineView(name=name, origin="/", contents=paths, time_view=_whole_session())
 
 
+#: the BIS the clinician reads: the patient's, the monitor's, the target and the bands (the
+#: MPC's internal reference and filtered BIS are the engineer's)
+_CLINICIAN_BIS: Final = [Paths.BIS_TRUE, Paths.BIS_MEASURED, Paths.BIS_TARGET_BAND]
+
+
 def default_blueprint(active_tab: int = 0) -> rrb.Blueprint:
-    """The layout sent with every recording: a clinician's tab (BIS with the 40-60 band, drug
-    rates, concentrations, pump states, events) and a control engineer's tab (BIS, theta
-    estimate against the truth, the models' criterion and the selected model, the predicted
-    BIS, solver status and step time, events), plus a devices tab (pump and monitor wire
-    values). The time panel shows simulation time; ``active_tab`` is the tab shown first."""
+    """The layout sent with every recording (live and replayed): a clinician's tab (BIS with
+    the target 50 and the labelled 45-55 and 40-60 bands, drug rates, propofol and
+    remifentanil concentrations each on its own axis, pump states, events) and a control
+    engineer's tab (BIS with the filtered BIS and the MPC's internal reference, C50p, C50r and
+    gamma in their units against the patient's true values, the models' criterion and the
+    selected model, the predicted BIS, solver status and step time, events), plus a devices
+    tab (pump and monitor wire values). The clinician's legends sit in the corner the
+    induction leaves free (BIS and rates fall: top right; concentrations rise: top left); the
+    other views keep rerun's default (each legend is a few blueprint chunks more, and a
+    ``--connect`` sink with no viewer yet buffers only so many before ``set_sinks`` waits).
+    The time panel shows simulation time; ``active_tab`` is the tab shown first."""
 
-    def bis() -> rrb.TimeSeriesView:  # a view lives in one container: one instance per tab
-        return _series("BIS", "/bis", y_range=(0.0, 100.0))
-
-    def events() -> rrb.TextLogView:
+    def events() -> rrb.TextLogView:  # a view lives in one container: one instance per tab
         return rrb.TextLogView(name="Events", origin="/events")
 
+    left, right = rrb.components.Corner2D.LeftTop, rrb.components.Corner2D.RightTop
     pumps = [pump_paths(d) for d in _DRUGS]
     clinician = rrb.Vertical(
-        bis(),
-        rrb.Horizontal(
-            _series("Propofol (mg/s)", "/rates/propofol"),
-            _series("Remifentanil (ug/s)", "/rates/remifentanil"),
+        _series(
+            "BIS: patient, monitor, target 50",
+            "/bis",
+            _CLINICIAN_BIS,
+            y_range=(0.0, 100.0),
+            legend=right,
         ),
         rrb.Horizontal(
-            _series("Effect-site and plasma concentrations", "/patient"),
+            _series("Propofol (mg/s)", "/rates/propofol", legend=right),
+            _series("Remifentanil (ug/s)", "/rates/remifentanil", legend=right),
+        ),
+        rrb.Horizontal(
+            _series("Propofol Ce, Cp (ug/mL)", "/patient/propofol", legend=left),
+            _series("Remifentanil Ce, Cp (ng/mL)", "/patient/remifentanil", legend=left),
             _states("Pump states", [p.state for p in pumps]),
         ),
         events(),
@@ -414,7 +484,10 @@ def default_blueprint(active_tab: int = 0) -> rrb.Blueprint:
         name="Clinician",
     )
     engineer = rrb.Vertical(
-        rrb.Horizontal(bis(), _series("Predicted BIS (+1..+N steps)", "/controller/predicted_bis")),
+        rrb.Horizontal(
+            _series("BIS, filtered BIS, MPC internal reference", "/bis", y_range=(0.0, 100.0)),
+            _series("Predicted BIS (+1..+N steps)", "/controller/predicted_bis"),
+        ),
         rrb.Horizontal(
             _series("C50p (ug/mL): estimate vs true", "/theta/c50p_ug_ml"),
             _series("C50r (ng/mL): estimate vs true", "/theta/c50r_ng_ml"),
@@ -422,7 +495,7 @@ def default_blueprint(active_tab: int = 0) -> rrb.Blueprint:
         ),
         rrb.Horizontal(
             _series("Criterion of every model", "/mmpc/criterion"),
-            _series("Selected model", "/mmpc/model_index"),
+            _series("Selected model (MMPC)", "/mmpc/model_index"),
             _series("Controller step time (ms)", "/controller/step_time_ms"),
         ),
         rrb.Horizontal(
@@ -454,9 +527,11 @@ def default_blueprint(active_tab: int = 0) -> rrb.Blueprint:
                 [x for p in pumps for x in (p.volume_infused_ml, p.syringe_remaining_ml)],
             ),
         ),
-        rrb.Horizontal(
-            _series("Monitor BIS", "/monitor", [Paths.MONITOR_BIS], y_range=(0.0, 100.0)),
-            _series("Monitor SQI (%)", "/monitor", [Paths.MONITOR_SQI_PCT], y_range=(0.0, 100.0)),
+        _series(
+            "Monitor BIS and SQI (%)",
+            "/monitor",
+            [Paths.MONITOR_BIS, Paths.MONITOR_SQI_PCT],
+            y_range=(0.0, 100.0),
         ),
         name="Devices",
     )
@@ -749,8 +824,7 @@ class SessionRecorder:
             return
         style = _STYLE.get(path)
         if style is not None:
-            series, color = style
-            self._stream.log(path, rr.SeriesLines(names=list(series), colors=[color]), static=True)
+            self._stream.log(path, style.archetype(), static=True)
 
     def _scalar(self, path: str, value: float | Sequence[float] | None) -> None:
         if value is None:
@@ -771,8 +845,11 @@ class SessionRecorder:
         if state is None:
             return
         name = _state_name(state)
-        if self._last_state.get(path) == name:
+        last = self._last_state.get(path)
+        if last == name:
             return
+        if last is None and path in _STATE_STYLE:
+            self._stream.log(path, _STATE_STYLE[path], static=True)
         self._last_state[path] = name
         if self.options.batched:
             self._set_time()
@@ -920,14 +997,14 @@ class SessionRecorder:
         wall_time_s: float | None = None,
     ) -> None:
         """:meth:`log_record` of a ``controllers.supervisor.ControllerStep`` (its held values on
-        every tick), the BIS target band and, on the ticks where the controller ran, the step
-        time (``step_time_s`` if given) and the criterion and predicted BIS of its
-        ``diagnostics`` (not in the step); its ``SupervisorEvent`` s as TextLog (warnings for
-        holds, clamps, alarms, EMCY, unacknowledged commands and fallbacks)."""
+        every tick), the BIS guide lines (:data:`BIS_GUIDE_LINES`) and, on the ticks where the
+        controller ran, the step time (``step_time_s`` if given) and the criterion and predicted
+        BIS of its ``diagnostics`` (not in the step); its ``SupervisorEvent`` s as TextLog
+        (warnings for holds, clamps, alarms, EMCY, unacknowledged commands and fallbacks)."""
         ran = bool(step.controller_ran)
         d = diagnostics if ran else None
         extra: dict[str, _Value] = {
-            Paths.BIS_TARGET_BAND: BIS_TARGET_BAND,
+            Paths.BIS_TARGET_BAND: BIS_GUIDE_LINES,
             Paths.CRITERION: None if d is None else d.criterion,
             Paths.PREDICTED_BIS: None if d is None else d.predicted_bis,
         }
@@ -1023,12 +1100,12 @@ class SessionRecorder:
         """Log one controller tick by keyword (``None``: not measured, or not this controller's),
         in the entities' units but ``step_time_s`` (s, logged in ms): ``y_ref`` is the BIS
         reference the optimiser tracked, ``criterion`` that of every model (MMPC: 45 values),
-        ``predicted_bis`` the BIS over the horizon (one step apart); the target band always."""
+        ``predicted_bis`` the BIS over the horizon (one step apart); the BIS guide lines always."""
         scalars: dict[str, _Value] = {
             Paths.BIS_MEASURED: bis_measured,
             Paths.BIS_FILTERED: bis_filtered,
             Paths.BIS_REFERENCE: y_ref,
-            Paths.BIS_TARGET_BAND: BIS_TARGET_BAND,
+            Paths.BIS_TARGET_BAND: BIS_GUIDE_LINES,
             Paths.COMMANDED_PROPOFOL_MG_S: propofol_mg_s,
             Paths.COMMANDED_REMIFENTANIL_UG_S: remifentanil_ug_s,
             pump_paths("propofol").commanded_ml_h: propofol_ml_h,

@@ -8,7 +8,13 @@ wall time the log's timestamps. Logged (entity paths of :mod:`bridge.recording`)
 BIS, SQI and validity, each pump's reported rate (PUMP_STATUS), state, alarm bits, volume
 infused and syringe remaining (PUMP_VOLUME), and the commanded rate (PUMP_CMD: SET_RATE, and the
 rate in force on KEEPALIVE). EMCY, NMT, boot-ups, pump commands other than SET_RATE/KEEPALIVE and
-alarm changes become events. A frame that does not pass (E2E drop, decode error, unknown
+alarm changes become events. So that the viewer's Clinician tab (the blueprint of live
+sessions, :func:`bridge.recording.default_blueprint`) shows the replay too, the monitor's BIS is
+also logged as the measured BIS (``bis/measured``, on the ticks the monitor marks it valid),
+with the BIS guide lines, and the commanded rates in mg/s and ug/s (``rates/<drug>/commanded_*``)
+through each pump's concentration: the one the controller read from the pump over SDO (object
+0x2001, in the log), else the protocol's default. (No CAN frame carries the patient's
+concentrations: that view stays empty.) A frame that does not pass (E2E drop, decode error, unknown
 COB-ID, error or remote frame, unreadable log line) becomes a WARN event on ``events/replay``
 naming the COB-ID and the error, and the replay goes on; E2E repeats are ignored as receivers
 ignore them, SDO frames (the canopen package's) are counted only.
@@ -30,7 +36,13 @@ from pathlib import Path
 import can
 from tqdm import tqdm
 
-from bridge.recording import RecordingOptions, SessionRecorder, pump_paths
+from bridge.recording import (
+    BIS_GUIDE_LINES,
+    Paths,
+    RecordingOptions,
+    SessionRecorder,
+    pump_paths,
+)
 from controllers.supervisor import ControllerStep
 from patient_emulator.emulator_core import EmulatorRecord
 from protocols import (
@@ -56,7 +68,9 @@ from protocols import (
     UnknownCobIdError,
     decode,
 )
+from protocols.descriptions import OD_CONCENTRATION_UG_ML, PUMP_DRUGS
 from protocols.ids import E2E_COB_IDS, NODE_PROPOFOL_PUMP, NODE_REMIFENTANIL_PUMP, is_sdo
+from protocols.units import mg_s_from_ul_h, ug_s_from_ul_h
 
 __all__ = ["ReplaySummary", "register", "replay_log"]
 
@@ -65,6 +79,13 @@ _SOURCE = "replay"
 #: the entity path of each recorded field of the emulator's and the controller's records
 _EMULATOR = {name: path for name, _, path, _ in EmulatorRecord.ENTITIES}
 _CONTROLLER = {name: path for name, _, path, _ in ControllerStep.ENTITIES}
+#: SDO server -> client (upload responses) of each pump: COB-ID 0x580 + node id
+_SDO_RESPONSE = {0x580 + node: drug for node, drug in _DRUG_OF_PUMP.items()}
+#: the drug rate of a volume rate (uL/h, concentration ug/mL), and its entity
+_DRUG_RATE = {
+    "propofol": (mg_s_from_ul_h, _CONTROLLER["propofol_mg_s"]),
+    "remifentanil": (ug_s_from_ul_h, _CONTROLLER["remifentanil_ug_s"]),
+}
 
 
 @dataclass
@@ -136,6 +157,23 @@ class _Replayer:
         self.receivers: dict[int, E2EReceiver] = {}
         self.commanded_ml_h: dict[str, float] = {}
         self.alarms: dict[str, PumpAlarm] = {}
+        self.concentration_ug_ml = {
+            _DRUG_OF_PUMP[node]: float(c) for node, (_, c) in PUMP_DRUGS.items()
+        }
+        self.last_bis: float | None = None
+
+    def sdo(self, cob_id: int, data: bytes) -> None:
+        """A pump's expedited SDO upload response of its concentration (0x2001): the rates in
+        mg/s and ug/s use it from then on."""
+        drug = _SDO_RESPONSE.get(cob_id)
+        if drug is None or len(data) != 8 or data[0] & 0xE3 != 0x43:  # expedited, size given
+            return
+        index, subindex = int.from_bytes(data[1:3], "little"), data[3]
+        if (index, subindex) != tuple(OD_CONCENTRATION_UG_ML):
+            return
+        value = int.from_bytes(data[4 : 8 - ((data[0] >> 2) & 0x3)], "little")
+        if value > 0:
+            self.concentration_ug_ml[drug] = float(value)
 
     def event(self, text: str, level: str, wall_time_s: float | None) -> None:
         self.summary.events += 1
@@ -162,6 +200,7 @@ class _Replayer:
         data = bytes(message.data)
         if is_sdo(cob_id):
             s.sdo += 1
+            self.sdo(cob_id, data)
             return
         if cob_id in E2E_COB_IDS:
             receiver = self.receivers.get(cob_id)
@@ -198,14 +237,23 @@ class _Replayer:
             if frame.state is ClockState.FINISHED:
                 self.event(f"SIM_CLOCK: session finished at {frame.t_s:g} s", "INFO", wall)
         elif isinstance(frame, BisProc1):
+            self.last_bis = frame.bis
             rec.log_values(
                 self.t_s,
-                {_EMULATOR["bis_measured"]: frame.bis, _EMULATOR["sqi_pct"]: frame.sqi_pct},
+                {
+                    _EMULATOR["bis_measured"]: frame.bis,
+                    _EMULATOR["sqi_pct"]: frame.sqi_pct,
+                    Paths.BIS_TARGET_BAND: BIS_GUIDE_LINES,
+                },
                 wall_time_s=wall,
             )
         elif isinstance(frame, BisProc3):
-            valid = 1.0 if BisFlags.BIS_VALID in frame.flags else 0.0
-            rec.log_values(self.t_s, {_EMULATOR["bis_valid"]: valid}, wall_time_s=wall)
+            valid = BisFlags.BIS_VALID in frame.flags
+            values = {_EMULATOR["bis_valid"]: 1.0 if valid else 0.0}
+            if valid and self.last_bis is not None:  # the BIS of this tick, marked valid
+                values[_CONTROLLER["bis"]] = self.last_bis
+            self.last_bis = None
+            rec.log_values(self.t_s, values, wall_time_s=wall)
         elif isinstance(frame, PumpStatus):
             drug = _DRUG_OF_PUMP[frame.node_id]
             p, alarms = pump_paths(drug), _EMULATOR[f"{drug}_alarms"]
@@ -245,7 +293,14 @@ class _Replayer:
                     wall,
                 )
             if frame.command in (PumpCommand.SET_RATE, PumpCommand.KEEPALIVE):
-                commanded = {_CONTROLLER[f"{drug}_rate_ul_h"]: self.commanded_ml_h.get(drug)}
+                ml_h = self.commanded_ml_h.get(drug)
+                to_drug_rate, drug_rate_path = _DRUG_RATE[drug]
+                commanded = {
+                    _CONTROLLER[f"{drug}_rate_ul_h"]: ml_h,
+                    drug_rate_path: None
+                    if ml_h is None
+                    else to_drug_rate(ml_h * 1000.0, self.concentration_ug_ml[drug]),
+                }
                 rec.log_values(self.t_s, commanded, wall_time_s=wall)
         elif isinstance(frame, Emcy):
             try:

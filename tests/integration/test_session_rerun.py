@@ -29,7 +29,13 @@ import pytest
 from rerun.chunk import RrdReader
 
 from bridge.processes.emulator import ExitReason
-from bridge.recording import APPLICATION_ID, Paths, pump_paths, session_recording_id
+from bridge.recording import (
+    APPLICATION_ID,
+    BIS_GUIDE_LINES,
+    Paths,
+    pump_paths,
+    session_recording_id,
+)
 from controllers.mmpc import grid_thetas
 from controllers.registry import make_controller
 from patient_emulator.models.population import draw_patient
@@ -127,7 +133,7 @@ def test_both_files_are_one_recording_with_the_blueprint(session: Path) -> None:
         assert {
             "Clinician",
             "Control engineer",
-            "BIS",
+            "BIS: patient, monitor, target 50",
             "C50p (ug/mL): estimate vs true",
             "Criterion of every model",
             "Events",
@@ -192,7 +198,7 @@ def test_the_controller_recording_holds_every_tick(
     status = texts(live, Paths.SOLVER_STATUS, "StateChange:state")
     assert status == _changes([r["solver_status"] for r in steps])
     band_t, band = scalars(live, Paths.BIS_TARGET_BAND)
-    assert len(band_t) == 61 and all(b == [40.0, 60.0] for b in band)
+    assert len(band_t) == 61 and all(b == list(BIS_GUIDE_LINES) for b in band)
     # every event of the controller's record, model switches among them
     events = texts(live, "events/controller", "TextLog:text")
     recorded = _rows(session / "controller" / "controller_events.csv")
@@ -248,6 +254,13 @@ def test_the_replay_agrees_with_the_live_session(
     assert replayed_bis == _column(emulator, "bis_measured")
     assert replayed_bis == _series(emulator_rec, Paths.MONITOR_BIS)
     assert _series(controller_rec, Paths.BIS_MEASURED) == replayed_bis
+    # ... and the replay's measured BIS too, so that its Clinician tab shows it
+    assert _series(replay, Paths.BIS_MEASURED) == replayed_bis
+    # the commands in mg/s and ug/s, from the uL/h on the bus (0.5 uL/h of rounding) through
+    # the concentrations the controller read over SDO
+    for path in (Paths.COMMANDED_PROPOFOL_MG_S, Paths.COMMANDED_REMIFENTANIL_UG_S):
+        live_rates = _series(controller_rec, path)
+        assert _series(replay, path) == pytest.approx(live_rates, abs=1e-5), path
     for drug in DRUGS:
         p = pump_paths(drug)
         # rates: the controller's commands as the bus carried them, and the pumps' reports

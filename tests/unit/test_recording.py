@@ -18,7 +18,7 @@ from rerun.chunk import RrdReader
 from bridge import recording
 from bridge.recording import (
     APPLICATION_ID,
-    BIS_TARGET_BAND,
+    BIS_GUIDE_LINES,
     Paths,
     RecordingOptions,
     SessionRecorder,
@@ -221,7 +221,7 @@ def test_both_files_are_one_recording_with_the_blueprint(session: tuple) -> None
             "Clinician",
             "Control engineer",
             "Devices",
-            "BIS",
+            "BIS: patient, monitor, target 50",
             "Events",
             "C50p (ug/mL): estimate vs true",
             "Criterion of every model",
@@ -291,7 +291,7 @@ def test_controller_streams_hold_every_step(session: tuple) -> None:
     _, rows = scalars(rec, Paths.STEP_TIME_MS)
     np.testing.assert_allclose(_one(rows), s.ctrl["dt"], rtol=1e-15)
     _, rows = scalars(rec, Paths.BIS_TARGET_BAND)
-    assert len(rows) == N_STEPS and {tuple(r) for r in rows} == {BIS_TARGET_BAND}
+    assert len(rows) == N_STEPS and {tuple(r) for r in rows} == {BIS_GUIDE_LINES}
     status = rec[("/" + Paths.SOLVER_STATUS, "StateChange:state")]
     assert [v[0] for v in status.values] == [
         "Solve_Succeeded",

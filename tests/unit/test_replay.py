@@ -11,8 +11,9 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from rerun.chunk import RrdReader
 
-from bridge.recording import Paths, RecordingOptions, SessionRecorder, pump_paths
+from bridge.recording import BIS_GUIDE_LINES, Paths, RecordingOptions, SessionRecorder, pump_paths
 from protocols import (
     BisFlags,
     BisProc1,
@@ -38,6 +39,7 @@ from protocols import (
 )
 from protocols.e2e_p11 import e2e_protect
 from protocols.ids import NODE_PROPOFOL_PUMP, NODE_REMIFENTANIL_PUMP
+from tests.unit import _blueprint
 from tests.unit._rrd_read import read_recording, scalars, texts, verify
 from tiva_hil import cli
 from tiva_hil.replay import replay_log
@@ -48,6 +50,7 @@ PUMPS = (NODE_PROPOFOL_PUMP, NODE_REMIFENTANIL_PUMP)
 DRUG = {NODE_PROPOFOL_PUMP: "propofol", NODE_REMIFENTANIL_PUMP: "remifentanil"}
 CORRUPT_BIS_TICK = 11  # BIS_PROC1 of this tick has a flipped bit: E2E CRC error
 UNREADABLE = "this is not a candump line\n"
+CONCENTRATION_UG_ML = {"propofol": 20_000.0, "remifentanil": 50.0}  # PROTOCOL.md 4.4 defaults
 
 
 @dataclass
@@ -330,3 +333,65 @@ def test_progress_bar_counts_every_line(
     replay_log(folder / "bus.log", tmp_path / "out.rrd", progress=True)
     err = capsys.readouterr().err
     assert f"{n_lines}/{n_lines}" in err and "bus.log" in err
+
+
+def test_the_replay_has_the_live_blueprint_and_data_in_every_clinician_view(
+    replayed: tuple,
+) -> None:
+    """Opened alone, a replay shows its data in the Clinician tab: every view of that tab but
+    the patient's concentrations (no frame carries them) has an entity of the replay."""
+    folder, exp, _ = replayed
+    rec = read_recording(folder / "replay.rrd")
+    entities = {entity for entity, _ in rec}
+    clinician = _blueprint.tab("Clinician")
+    empty = [v.name for v in _blueprint.views(clinician) if not _blueprint.shown(v, entities)]
+    assert empty == ["Propofol Ce, Cp (ug/mL)", "Remifentanil Ce, Cp (ng/mL)"]
+    reader = RrdReader(folder / "replay.rrd")
+    (store,) = reader.blueprints()
+    names = set()
+    for chunk in reader.stream(store=store):
+        batch = chunk.to_record_batch()
+        for column in batch.schema.names:
+            if column.endswith(":display_name"):
+                names.update(v[0] for v in batch.column(column).to_pylist() if v)
+    assert {"Clinician", "Control engineer", "Devices"} | {
+        v.name for v in _blueprint.views(clinician)
+    } <= names
+    # the monitor's BIS, where it marks it valid, is the measured BIS; the guide lines with it
+    assert _series(rec, Paths.BIS_MEASURED) == exp.bis
+    _, band = scalars(rec, Paths.BIS_TARGET_BAND)
+    assert band and all(b == list(BIS_GUIDE_LINES) for b in band)
+    # the commanded rates in mg/s and ug/s through the default concentrations (no SDO here)
+    for drug, path in (
+        ("propofol", Paths.COMMANDED_PROPOFOL_MG_S),
+        ("remifentanil", Paths.COMMANDED_REMIFENTANIL_UG_S),
+    ):
+        concentration = CONCENTRATION_UG_ML[drug]
+        per = 1000.0 if drug == "propofol" else 1.0  # ug/s -> mg/s
+        expected = {
+            t: ml_h * 1000.0 * concentration / 3.6e6 / per
+            for t, ml_h in exp.commanded_ml_h[drug].items()
+        }
+        assert _series(rec, path) == pytest.approx(expected, rel=1e-12), drug
+
+
+def test_the_concentration_read_over_sdo_converts_the_rates(tmp_path: Path) -> None:
+    """The pump's SDO upload response of its concentration (0x2001) sets the mg/s of its
+    volume rate: 10 mg/mL instead of the default 20, 1 mg/s where the default gives 2."""
+    bus = Bus()
+    bus.send(SimClock(0, ClockMode.LOCKSTEP))
+    bus.raw(0x5A1, bytes([0x4B, 0x01, 0x20, 0x00, 0x10, 0x27, 0x00, 0x00]))  # 10000 ug/mL
+    bus.send(PumpCmd.set_rate(NODE_PROPOFOL_PUMP, 1, 360_000))  # 360 mL/h
+    bus.send(PumpCmd.set_rate(NODE_REMIFENTANIL_PUMP, 1, 360_000))
+    bus.send(SimClock(1000, ClockMode.LOCKSTEP))
+    bus.raw(0x5A1, bytes([0x43, 0x00, 0x20, 0x00, 0x01, 0x00, 0x00, 0x00]))  # drug code: ignored
+    bus.send(PumpCmd(NODE_PROPOFOL_PUMP, PumpCommand.KEEPALIVE, 1))
+    with can.Logger(tmp_path / "bus.log") as logger:
+        for message in bus.messages:
+            logger.on_message_received(message)
+    summary = replay_log(tmp_path / "bus.log", tmp_path / "replay.rrd")
+    assert summary.sdo == 2 and summary.n_bad == 0
+    rec = read_recording(tmp_path / "replay.rrd")
+    assert _series(rec, Paths.COMMANDED_PROPOFOL_MG_S) == {0.0: 1.0, 1.0: 1.0}
+    # the remifentanil pump's default, 50 ug/mL: 360 mL/h = 5 ug/s
+    assert _series(rec, Paths.COMMANDED_REMIFENTANIL_UG_S) == {0.0: pytest.approx(5.0)}
