@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import signal
 import subprocess
@@ -25,6 +26,11 @@ import sys
 import time
 from pathlib import Path
 
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.image
+import matplotlib.pyplot as plt
 import pytest
 from rerun.chunk import RrdReader
 
@@ -44,6 +50,7 @@ from protocols.session import ControllerExit
 from tests.unit._rrd_read import Column, read_recording, scalars, texts, verify
 from tiva_hil.closed_loop import LoopSettings, run_closed_loop
 from tiva_hil.replay import replay_log
+from tiva_hil.session_plot import build_session_figure, recorded_theta_true
 
 SESSION_TIMEOUT_S = 180.0  # liveness bound, not a speed requirement
 RUN = (sys.executable, "-m", "tiva_hil.cli", "run")
@@ -138,6 +145,46 @@ def test_both_files_are_one_recording_with_the_blueprint(session: Path) -> None:
             "Criterion of every model",
             "Events",
         } <= names, name
+
+
+def test_the_session_figure_shows_theta_beside_the_recorded_truth(
+    session: Path, emulator_rec: Recording
+) -> None:
+    """session.png of the real session, and its figure rebuilt from the folder: C50p, C50r and
+    gamma in their units on their own axes, each beside the patient's true value as the
+    emulator recorded it."""
+    height_px, width_px, _ = matplotlib.image.imread(session / "session.png").shape
+    assert (width_px, height_px) == (12 * 110, 11 * 110)  # with the theta panels
+    truth = recorded_theta_true(session / "emulator.rrd")
+    recorded = tuple(
+        _series(emulator_rec, p)[0.0]
+        for p in (Paths.THETA_C50P_TRUE, Paths.THETA_C50R_TRUE, Paths.THETA_GAMMA_TRUE)
+    )
+    assert truth == recorded
+    fig = build_session_figure(
+        session / "emulator" / "emulator.csv",
+        session / "controller" / "controller_steps.csv",
+        "session",
+        theta_true=truth,
+    )
+    assert fig is not None
+    try:
+        theta_axes = fig.axes[3:]
+        assert [ax.get_ylabel() for ax in theta_axes] == ["C50p (ug/mL)", "C50r (ng/mL)", "gamma"]
+        steps = _rows(session / "controller" / "controller_steps.csv")
+        for ax, true, column in zip(
+            theta_axes,
+            recorded,
+            ("theta_c50p_ug_ml", "theta_c50r_ng_ml", "theta_gamma"),
+            strict=True,
+        ):
+            lines = {ln.get_label(): ln for ln in ax.get_lines()}
+            assert set(lines["true (patient)"].get_ydata()) == {true}
+            (estimate,) = [ln for label, ln in lines.items() if "estimate" in label]
+            drawn = {float(v) for v in estimate.get_ydata() if not math.isnan(v)}
+            assert drawn == {float(r[column]) for r in steps if r[column]}
+    finally:
+        plt.close(fig)
 
 
 def test_the_emulator_recording_holds_every_tick(session: Path, emulator_rec: Recording) -> None:
