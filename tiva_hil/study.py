@@ -80,7 +80,7 @@ from patient_emulator.models.population import (
 from protocols.errors import TivaHilError
 from tiva_hil.closed_loop import LinkMode, LoopRecord, LoopSettings, run_closed_loop
 from tiva_hil.metrics import TABLE_COLUMNS, InductionMetrics, markdown_table
-from tiva_hil.session_plot import BIS_GUIDES
+from tiva_hil.session_plot import draw_bis_guides, legend_outside
 
 LEGACY_STUDY_PRESET = "aubouin2023-legacy"
 STUDY_PRESETS: tuple[str, ...] = (DEFAULT_PRESET, LEGACY_STUDY_PRESET)
@@ -425,54 +425,120 @@ def _worst(results: Sequence[PatientResult]) -> PatientResult:
     return min(results, key=lambda r: (r.metrics.bis_nadir, r.index))
 
 
-def write_figures(out: Path, by_controller: dict[str, list[PatientResult]]) -> list[Path]:
+#: each built-in controller's colour in the study figures (a user's controller takes the next
+#: free one of matplotlib's tab10)
+CONTROLLER_COLORS: dict[str, str] = {"pid": "tab:blue", "nmpc": "tab:orange", "mmpc": "tab:purple"}
+_MORE_COLORS = ("tab:green", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:red")
+
+
+def controller_colors(names: Sequence[str]) -> dict[str, str]:
+    """A distinct colour per controller, the built-in ones always the same."""
+    colors = {n: CONTROLLER_COLORS[n] for n in names if n in CONTROLLER_COLORS}
+    free = [c for c in _MORE_COLORS if c not in colors.values()]
+    for name in names:
+        if name not in colors:
+            colors[name] = free.pop(0) if free else f"C{len(colors) % 10}"
+    return colors
+
+
+def bis_mean_std_figure(by_controller: dict[str, list[PatientResult]]) -> Any:
+    """``bis_mean_std.png``: each controller's mean BIS and its mean ± std band, in its own
+    colour (the band edged in it, so that overlapping bands stay apart), the target 50 and the
+    45-55 and 40-60 bands labelled; the legend right of the data."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colors = controller_colors(list(by_controller))
+    fig, ax = plt.subplots(figsize=(10, 4.8), layout="constrained")
+    draw_bis_guides(ax)
+    for name, rs in by_controller.items():
+        t_min = rs[0].t_s / 60.0
+        bis = np.stack([r.bis for r in rs])
+        mean, std = bis.mean(axis=0), bis.std(axis=0)
+        color = colors[name]
+        label = controller_label(name)
+        ax.plot(t_min, mean, color=color, lw=1.8, label=f"{label} mean (n = {len(rs)})", zorder=4)
+        ax.fill_between(
+            t_min,
+            mean - std,
+            mean + std,
+            facecolor=matplotlib.colors.to_rgba(color, 0.12),
+            edgecolor=matplotlib.colors.to_rgba(color, 0.9),
+            lw=0.8,
+            ls="--",
+            label=f"{label} mean ± std",
+            zorder=3,
+        )
+    ax.set(xlabel="time (min)", ylabel="BIS", title="BIS, mean ± std over the population")
+    ax.set_ylim(0, 100)
+    legend_outside(ax)
+    return fig
+
+
+def worst_undershoot_figure(by_controller: dict[str, list[PatientResult]]) -> Any:
+    """``worst_undershoot.png``: per controller (a column, in its colour) its patient of the
+    largest undershoot: BIS with the target and bands, propofol, remifentanil; each row on one
+    y-scale for every controller, so that the columns compare at a glance."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     names = list(by_controller)
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    for name in names:
-        rs = by_controller[name]
-        t_min = rs[0].t_s / 60.0
-        bis = np.stack([r.bis for r in rs])
-        mean, std = bis.mean(axis=0), bis.std(axis=0)
-        (line,) = ax.plot(t_min, mean, label=f"{controller_label(name)} (n = {len(rs)})")
-        ax.fill_between(t_min, mean - std, mean + std, color=line.get_color(), alpha=0.2)
-    for y, style in BIS_GUIDES:
-        ax.axhline(y, color="grey", lw=0.8, ls=style)
-    ax.set(xlabel="time (min)", ylabel="BIS", title="BIS, mean ± std over the population")
-    ax.set_ylim(0, 100)
-    ax.legend()
-    fig.tight_layout()
-    paths = [out / "bis_mean_std.png"]
-    fig.savefig(paths[0], dpi=120)
-    plt.close(fig)
-
-    fig, axes = plt.subplots(3, len(names), figsize=(4.2 * len(names), 8), squeeze=False)
+    colors = controller_colors(names)
+    fig, axes = plt.subplots(
+        3,
+        len(names),
+        figsize=(4.2 * len(names) + 1.8, 8),
+        squeeze=False,
+        sharex=True,
+        sharey="row",
+        layout="constrained",
+    )
     for col, name in enumerate(names):
         r = _worst(by_controller[name])
         t_min = r.t_s / 60.0
+        color = colors[name]
         a = axes[0, col]
-        a.plot(t_min, r.bis)
-        a.axhline(50.0, color="grey", lw=0.8)
-        a.axhline(45.0, color="grey", lw=0.8, ls=":")
+        draw_bis_guides(a)
+        a.plot(t_min, r.bis, color=color, lw=1.5, label="BIS", zorder=4)
         a.set(
             title=f"{controller_label(name)}: patient {r.index}, "
             f"BIS_NADIR {r.metrics.bis_nadir:.2f}",
-            ylabel="BIS",
             ylim=(0, 100),
         )
-        axes[1, col].step(t_min, r.propofol_mg_s, where="post")
-        axes[1, col].set(ylabel="propofol (mg/s)")
-        axes[2, col].step(t_min, r.remifentanil_ug_s, where="post", color="tab:red")
-        axes[2, col].set(ylabel="remifentanil (ug/s)", xlabel="time (min)")
+        axes[1, col].step(t_min, r.propofol_mg_s, where="post", color=color)
+        axes[2, col].step(t_min, r.remifentanil_ug_s, where="post", color=color, ls="-.")
+        axes[2, col].set(xlabel="time (min)")
+    axes[0, 0].set(ylabel="BIS")
+    axes[1, 0].set(ylabel="propofol (mg/s)")
+    axes[2, 0].set(ylabel="remifentanil (ug/s)")
+    for row in (1, 2):
+        axes[row, 0].set_ylim(bottom=0.0)
+    handles, labels = axes[0, -1].get_legend_handles_labels()
+    axes[0, -1].legend(
+        handles[:3],
+        labels[:3],
+        loc="upper left",
+        bbox_to_anchor=(1.02, 1.0),
+        borderaxespad=0.0,
+        fontsize="small",
+    )
     fig.suptitle("Worst undershoot case per controller")
-    fig.tight_layout()
-    paths.append(out / "worst_undershoot.png")
-    fig.savefig(paths[1], dpi=120)
-    plt.close(fig)
+    return fig
+
+
+def write_figures(out: Path, by_controller: dict[str, list[PatientResult]]) -> list[Path]:
+    """Write :func:`bis_mean_std_figure` and :func:`worst_undershoot_figure` into ``out``."""
+    import matplotlib.pyplot as plt
+
+    paths = [out / "bis_mean_std.png", out / "worst_undershoot.png"]
+    for path, build in zip(paths, (bis_mean_std_figure, worst_undershoot_figure), strict=True):
+        fig = build(by_controller)
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
     return paths
 
 
