@@ -33,6 +33,7 @@ from types import FrameType
 from typing import Final
 from urllib.parse import quote
 
+from protocols.errors import TivaHilError
 from protocols.session import RRD_FILES
 
 __all__ = [
@@ -142,7 +143,7 @@ def _listening(port: int) -> bool:
         return False
 
 
-class _Stop(Exception):  # noqa: N818 (a signal, not an error)
+class _Stop(TivaHilError):  # noqa: N818 (a signal, not an error)
     """SIGTERM while serving: stop as on Ctrl-C."""
 
 
