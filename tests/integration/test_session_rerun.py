@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import signal
 import subprocess
@@ -25,11 +26,22 @@ import sys
 import time
 from pathlib import Path
 
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.image
+import matplotlib.pyplot as plt
 import pytest
 from rerun.chunk import RrdReader
 
 from bridge.processes.emulator import ExitReason
-from bridge.recording import APPLICATION_ID, Paths, pump_paths, session_recording_id
+from bridge.recording import (
+    APPLICATION_ID,
+    BIS_GUIDE_LINES,
+    Paths,
+    pump_paths,
+    session_recording_id,
+)
 from controllers.mmpc import grid_thetas
 from controllers.registry import make_controller
 from patient_emulator.models.population import draw_patient
@@ -38,6 +50,7 @@ from protocols.session import ControllerExit
 from tests.unit._rrd_read import Column, read_recording, scalars, texts, verify
 from tiva_hil.closed_loop import LoopSettings, run_closed_loop
 from tiva_hil.replay import replay_log
+from tiva_hil.session_plot import build_session_figure, recorded_theta_true
 
 SESSION_TIMEOUT_S = 180.0  # liveness bound, not a speed requirement
 RUN = (sys.executable, "-m", "tiva_hil.cli", "run")
@@ -127,11 +140,51 @@ def test_both_files_are_one_recording_with_the_blueprint(session: Path) -> None:
         assert {
             "Clinician",
             "Control engineer",
-            "BIS",
+            "BIS: patient, monitor, target 50",
             "C50p (ug/mL): estimate vs true",
             "Criterion of every model",
             "Events",
         } <= names, name
+
+
+def test_the_session_figure_shows_theta_beside_the_recorded_truth(
+    session: Path, emulator_rec: Recording
+) -> None:
+    """session.png of the real session, and its figure rebuilt from the folder: C50p, C50r and
+    gamma in their units on their own axes, each beside the patient's true value as the
+    emulator recorded it."""
+    height_px, width_px, _ = matplotlib.image.imread(session / "session.png").shape
+    assert (width_px, height_px) == (12 * 110, 11 * 110)  # with the theta panels
+    truth = recorded_theta_true(session / "emulator.rrd")
+    recorded = tuple(
+        _series(emulator_rec, p)[0.0]
+        for p in (Paths.THETA_C50P_TRUE, Paths.THETA_C50R_TRUE, Paths.THETA_GAMMA_TRUE)
+    )
+    assert truth == recorded
+    fig = build_session_figure(
+        session / "emulator" / "emulator.csv",
+        session / "controller" / "controller_steps.csv",
+        "session",
+        theta_true=truth,
+    )
+    assert fig is not None
+    try:
+        theta_axes = fig.axes[3:]
+        assert [ax.get_ylabel() for ax in theta_axes] == ["C50p (ug/mL)", "C50r (ng/mL)", "gamma"]
+        steps = _rows(session / "controller" / "controller_steps.csv")
+        for ax, true, column in zip(
+            theta_axes,
+            recorded,
+            ("theta_c50p_ug_ml", "theta_c50r_ng_ml", "theta_gamma"),
+            strict=True,
+        ):
+            lines = {ln.get_label(): ln for ln in ax.get_lines()}
+            assert set(lines["true (patient)"].get_ydata()) == {true}
+            (estimate,) = [ln for label, ln in lines.items() if "estimate" in label]
+            drawn = {float(v) for v in estimate.get_ydata() if not math.isnan(v)}
+            assert drawn == {float(r[column]) for r in steps if r[column]}
+    finally:
+        plt.close(fig)
 
 
 def test_the_emulator_recording_holds_every_tick(session: Path, emulator_rec: Recording) -> None:
@@ -192,7 +245,7 @@ def test_the_controller_recording_holds_every_tick(
     status = texts(live, Paths.SOLVER_STATUS, "StateChange:state")
     assert status == _changes([r["solver_status"] for r in steps])
     band_t, band = scalars(live, Paths.BIS_TARGET_BAND)
-    assert len(band_t) == 61 and all(b == [40.0, 60.0] for b in band)
+    assert len(band_t) == 61 and all(b == list(BIS_GUIDE_LINES) for b in band)
     # every event of the controller's record, model switches among them
     events = texts(live, "events/controller", "TextLog:text")
     recorded = _rows(session / "controller" / "controller_events.csv")
@@ -248,6 +301,13 @@ def test_the_replay_agrees_with_the_live_session(
     assert replayed_bis == _column(emulator, "bis_measured")
     assert replayed_bis == _series(emulator_rec, Paths.MONITOR_BIS)
     assert _series(controller_rec, Paths.BIS_MEASURED) == replayed_bis
+    # ... and the replay's measured BIS too, so that its Clinician tab shows it
+    assert _series(replay, Paths.BIS_MEASURED) == replayed_bis
+    # the commands in mg/s and ug/s, from the uL/h on the bus (0.5 uL/h of rounding) through
+    # the concentrations the controller read over SDO
+    for path in (Paths.COMMANDED_PROPOFOL_MG_S, Paths.COMMANDED_REMIFENTANIL_UG_S):
+        live_rates = _series(controller_rec, path)
+        assert _series(replay, path) == pytest.approx(live_rates, abs=1e-5), path
     for drug in DRUGS:
         p = pump_paths(drug)
         # rates: the controller's commands as the bus carried them, and the pumps' reports
