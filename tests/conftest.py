@@ -3,6 +3,9 @@
 `require(condition, what, how)`: a test that needs a component CI provides must fail, not skip,
 when CI=true and the component is missing; on a developer machine it skips and says how to
 enable it.
+
+Property tests (hypothesis) run without a deadline: a time limit per example is a timed
+assertion, and on this loaded 2-core machine an example of a few ms can take a few hundred.
 """
 
 from __future__ import annotations
@@ -12,6 +15,10 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
+
+settings.register_profile("tiva-hil", deadline=None)
+settings.load_profile("tiva-hil")
 
 SHARED_DIR = Path(__file__).resolve().parents[1].parent / "shared"
 PAS_DIR = SHARED_DIR / "reference" / "pas"
