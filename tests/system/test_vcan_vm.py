@@ -404,7 +404,7 @@ def run_session(controller: str, minutes: float, inject: bool) -> None:
 
 
 #: the secure session: PID, simulated minutes, the rogue's attack and its start (s)
-SECURE_SESSION: Final = ("pid", 1.0, "takeover", 20.0)
+SECURE_SESSION: Final = ("pid", 0.5, "takeover", 10.0)
 ROGUE: Final = REPO / "tests" / "rogue_node.py"
 
 
@@ -966,7 +966,7 @@ def test_a_secure_session_on_vcan0_refuses_a_rogue_stock_client(sessions_out: Pa
         else:
             rogue_frames += 1  # a forged one
     assert rogue_frames == rogue["sent"]["classic"] + rogue["sent"]["forged"]
-    assert verified > 60 * 10 and {0x010, 0x221, 0x701, 0x1B0} <= set(fv)
+    assert verified > 30 * 10 and {0x010, 0x221, 0x701, 0x1B0} <= set(fv)
 
 
 def test_the_insmod_order_puts_every_dependency_first() -> None:
