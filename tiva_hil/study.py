@@ -2,7 +2,8 @@
 
 ::
 
-    tiva-hil study --controllers pid,nmpc,mmpc --patients 500 --seed S --jobs N --out DIR
+    tiva-hil study --controllers pid,nmpc,mmpc --patients 500 --seed S --out DIR
+                   [--jobs N | --scheduler tcp://HOST:PORT] [--dashboard]
                    [--preset default|aubouin2023-legacy] [--minutes 10] [--solver sqp|ipopt]
 
 Presets
@@ -17,17 +18,25 @@ Presets
     stepped at the controller's Ts, as the paper's simulator did.
 
 Work
-    One task per (controller, patient), run by ``--jobs`` processes (``concurrent.futures``;
-    ``--jobs 1`` runs in this process). Each process builds each NLP solver once
-    (``controllers.registry.shared_solver``; the compiled library is cached on disk and compiled in
-    the parent before the workers start) and reuses it for all its patients.
+    One task per (controller, patient), on dask.distributed (:mod:`tiva_hil.study_dask`):
+    ``--jobs N`` starts a local cluster of N worker processes, one thread each, every server on
+    127.0.0.1; ``--scheduler ADDRESS`` sends the tasks to an existing cluster's workers; the same
+    code runs both. ``--jobs 1`` without a scheduler runs in this process, without dask. A task
+    returns its result file's content and this process writes it, so workers need no access to
+    DIR; at most a few tasks per worker thread are in flight, so this process's memory does not
+    grow with the population. A task lost with its worker is run again elsewhere. Each worker
+    builds or loads each NLP solver once, when it joins (a worker plugin;
+    ``controllers.registry.shared_solver``; the compiled library is cached on disk, compiled here
+    before a local cluster starts, and compiled once per machine under a file lock elsewhere),
+    and reuses it for all its patients.
 
 Resumable
     Each finished (controller, patient) is written at once to ``DIR/results/<controller>/
     p<index>.npz`` (written to a temporary file, then renamed). A rerun with the same study
-    (preset, seed, minutes, solver) skips the results that exist; an interrupted run loses at
-    most the patients in flight. ``DIR/study_config.json`` pins the study: a rerun with another
-    preset, seed, duration or solver into the same folder is refused.
+    (preset, seed, minutes, solver) skips the results that exist, whichever workers ran them;
+    an interrupted run loses at most the patients in flight. ``DIR/study_config.json`` pins the
+    study: a rerun with another preset, seed, duration or solver into the same folder is
+    refused.
 
 A folder keeps what it holds
     ``study_config.json`` also lists the folder's controllers and its population size. A run
@@ -56,19 +65,18 @@ the controller's sampling instants, the k-th stamped k Ts (the paper, "Loop orde
 from __future__ import annotations
 
 import argparse
-import concurrent.futures
 import contextlib
 import csv
+import io
 import itertools
 import json
 import math
-import multiprocessing
 import os
 import platform
 import sys
 import tempfile
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -248,21 +256,24 @@ def _summary(record: LoopRecord) -> dict[str, Any]:
     }
 
 
-def _write_npz_atomic(path: Path, **arrays: Any) -> None:
+def _write_atomic(path: Path, data: bytes) -> None:
+    """``data`` into ``path`` through a temporary file of the same folder, then renamed: a
+    half-written file never has the result's name."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
+            f.write(data)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
 
 
-def run_one(config: StudyConfig, controller: str, index: int, out: Path) -> tuple[float, float]:
-    """Simulate one (controller, patient), write its result file; returns its wall time and
-    its CPU time (this process), in s."""
+def compute_one(config: StudyConfig, controller: str, index: int) -> tuple[bytes, float, float]:
+    """Simulate one (controller, patient): its result file's content (``.npz``), its wall time
+    and its CPU time (this process), in s. Runs where the task runs (a worker); the caller
+    writes the file."""
     start, cpu_start = time.perf_counter(), time.process_time()
     draw, ctrl = _build(config, controller, index)
     record = run_closed_loop(draw.spec, ctrl, _loop_settings(config, ctrl.ts_s))
@@ -288,20 +299,24 @@ def run_one(config: StudyConfig, controller: str, index: int, out: Path) -> tupl
         "wall_s": wall_s,
         "cpu_s": cpu_s,
     }
-    _write_npz_atomic(
-        result_path(out, controller, index),
+    buffer = io.BytesIO()
+    np.savez(
+        buffer,
         t_s=np.array([r.t_s for r in ticks]),
         bis=record.controller_bis(),
         propofol_mg_s=np.array([r.commanded_propofol_mg_s for r in ticks]),
         remifentanil_ug_s=np.array([r.commanded_remifentanil_ug_s for r in ticks]),
         meta=np.array(json.dumps(meta)),
     )
+    return buffer.getvalue(), wall_s, cpu_s
+
+
+def run_one(config: StudyConfig, controller: str, index: int, out: Path) -> tuple[float, float]:
+    """Simulate one (controller, patient), write its result file; returns its wall time and
+    its CPU time (this process), in s."""
+    data, wall_s, cpu_s = compute_one(config, controller, index)
+    _write_atomic(result_path(out, controller, index), data)
     return wall_s, cpu_s
-
-
-def _worker(args: tuple[StudyConfig, str, int, str]) -> tuple[str, int, tuple[float, float]]:
-    config, controller, index, out = args
-    return controller, index, run_one(config, controller, index, Path(out))
 
 
 @dataclass(frozen=True)
@@ -482,47 +497,85 @@ def study_progress(total: int, enabled: bool, stream: IO[str] | None = None) -> 
     )
 
 
+def _task(config: StudyConfig, controller: str, index: int) -> tuple[bytes, float, float]:
+    """One (controller, patient) on a worker (:func:`compute_one`)."""
+    return compute_one(config, controller, index)
+
+
+#: Tasks in flight per worker thread: enough to keep every worker busy between two results,
+#: few enough that the client holds no more than a window of results, whatever the population.
+_TASKS_PER_THREAD = 4
+
+
 def _execute(
-    config: StudyConfig, tasks: list[tuple[str, int]], out: Path, jobs: int, progress: bool
-) -> dict[str, list[tuple[float, float]]]:
-    """Run the tasks; per controller, the (wall, CPU) time in s of each computed patient."""
+    config: StudyConfig,
+    tasks: list[tuple[str, int]],
+    out: Path,
+    jobs: int,
+    progress: bool,
+    scheduler: str | None = None,
+    dashboard: bool = False,
+) -> tuple[dict[str, list[tuple[float, float]]], dict[str, Any]]:
+    """Run the tasks: in this process (``jobs`` 1, no scheduler), else on a dask cluster, a
+    local one of ``jobs`` workers or the ``scheduler``'s. Returns, per controller, the (wall,
+    CPU) time in s of each computed patient, and what ran them (for study.json)."""
     walls: dict[str, list[tuple[float, float]]] = {}
-    bar = study_progress(len(tasks), progress)
-    try:
-        if jobs == 1:
+    if scheduler is None and jobs == 1:
+        with contextlib.closing(study_progress(len(tasks), progress)) as bar:
             for controller, index in tasks:
                 walls.setdefault(controller, []).append(run_one(config, controller, index, out))
                 bar.update()
-            return walls
-        context = multiprocessing.get_context("spawn")
-        with (
-            _single_threaded_blas_in_children(),
-            concurrent.futures.ProcessPoolExecutor(jobs, mp_context=context) as pool,
-        ):
-            futures = [pool.submit(_worker, (config, c, i, str(out))) for c, i in tasks]
-            try:
-                for future in concurrent.futures.as_completed(futures):
-                    controller, _, wall = future.result()
-                    walls.setdefault(controller, []).append(wall)
-                    bar.update()
-            except BaseException:
-                pool.shutdown(wait=True, cancel_futures=True)
-                raise
-        return walls
-    finally:
-        bar.close()
+        return walls, {"runner": "this process", "workers": 1}
+    if not tasks:
+        return walls, {"runner": "none (nothing to compute)", "workers": 0}
+    from tiva_hil import study_dask
+
+    with (
+        _single_threaded_blas_in_children(),
+        study_dask.open_client(jobs, scheduler, dashboard=dashboard) as client,
+    ):
+        if client.dashboard_link and dashboard:
+            print(f"study: dashboard on {client.dashboard_link}", file=sys.stderr, flush=True)
+        controllers = sorted({c for c, _ in tasks})
+        client.register_plugin(
+            study_dask.Warmup("tiva-hil-study-solvers", _warm_solvers, config, controllers)
+        )
+        info = client.scheduler_info()
+        threads = sum(int(w.get("nthreads", 1)) for w in info["workers"].values()) or 1
+        runner = {
+            "runner": "dask.distributed",
+            "scheduler": scheduler or "local cluster",
+            "scheduler_address": client.scheduler.address,
+            "workers": len(info["workers"]),
+            "worker_threads": threads,
+        }
+        items = (((c, i), (config, c, i)) for c, i in tasks)
+        with contextlib.closing(study_progress(len(tasks), progress)) as bar:
+            for name, result in study_dask.map_unordered(
+                client, _task, items, window=_TASKS_PER_THREAD * threads, key_prefix="study"
+            ):
+                controller, index = name  # type: ignore[misc]
+                data, wall_s, cpu_s = result
+                _write_atomic(result_path(out, controller, index), data)
+                walls.setdefault(controller, []).append((wall_s, cpu_s))
+                bar.update()
+    return walls, runner
 
 
-def write_csv(path: Path, results: Sequence[PatientResult]) -> None:
+def write_csv(path: Path, results: Iterable[PatientResult]) -> None:
+    """One row per result, written as they come (``results`` may be a generator: the file is
+    streamed, whatever the population)."""
     patient_keys: tuple[str, ...] = ("population_preset", "age_yr", "height_cm", "weight_kg")
     patient_keys += ("sex", "c50p_ug_ml", "c50r_ng_ml", "gamma")
-    summary_keys = tuple(results[0].meta["summary"]) if results else ()
+    stream = iter(results)
+    first = next(stream, None)
+    summary_keys = tuple(first.meta["summary"]) if first is not None else ()
     timing = ("wall_s", "cpu_s")
     header = ("controller", "patient", *METRIC_FIELDS, *patient_keys, *summary_keys, *timing)
     with path.open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(header)
-        for r in results:
+        for r in itertools.chain([first] if first is not None else [], stream):
             m = asdict(r.metrics)
             w.writerow(
                 [
@@ -536,25 +589,65 @@ def write_csv(path: Path, results: Sequence[PatientResult]) -> None:
             )
 
 
-def _worst(results: Sequence[PatientResult]) -> PatientResult:
-    """The largest undershoot: lowest BIS_NADIR (US = max(0, 45 - nadir)), then lowest index."""
-    return min(results, key=lambda r: (r.metrics.bis_nadir, r.index))
+class ControllerSummary:
+    """What the table and the figures need of one controller's results, gathered one result at
+    a time (nothing of a patient is kept but its metrics): the metrics, the BIS mean and
+    population std over time (Welford's update), the patient of the largest undershoot."""
+
+    def __init__(self) -> None:
+        self.metrics: list[InductionMetrics] = []
+        self.t_s: np.ndarray | None = None
+        self.bis_mean: np.ndarray | None = None
+        self._m2: np.ndarray | None = None
+        #: (BIS_NADIR, index) of the largest undershoot: lowest nadir, then lowest index
+        self.worst: tuple[float, int] | None = None
+
+    def add(self, r: PatientResult) -> None:
+        self.metrics.append(r.metrics)
+        bis = np.asarray(r.bis, dtype=float)
+        if self.bis_mean is None or self._m2 is None:
+            self.t_s = np.array(r.t_s, dtype=float)
+            self.bis_mean, self._m2 = bis.copy(), np.zeros_like(bis)
+        else:
+            delta = bis - self.bis_mean
+            self.bis_mean += delta / len(self.metrics)
+            self._m2 += delta * (bis - self.bis_mean)
+        key = (r.metrics.bis_nadir, r.index)
+        if self.worst is None or key < self.worst:
+            self.worst = key
+
+    @property
+    def bis_std(self) -> np.ndarray:
+        assert self._m2 is not None
+        return np.sqrt(self._m2 / len(self.metrics))
 
 
-def write_figures(out: Path, by_controller: dict[str, list[PatientResult]]) -> list[Path]:
+def _results(
+    out: Path, controllers: Sequence[str], n_patients: int, into: dict[str, ControllerSummary]
+) -> Iterator[PatientResult]:
+    """Every controller's results from disk, one at a time, each added to its summary."""
+    for c in controllers:
+        summary = into[c] = ControllerSummary()
+        for i in range(n_patients):
+            r = load_result(result_path(out, c, i))
+            summary.add(r)
+            yield r
+
+
+def write_figures(out: Path, summaries: dict[str, ControllerSummary]) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    names = list(by_controller)
+    names = list(summaries)
     fig, ax = plt.subplots(figsize=(8, 4.5))
     for name in names:
-        rs = by_controller[name]
-        t_min = rs[0].t_s / 60.0
-        bis = np.stack([r.bis for r in rs])
-        mean, std = bis.mean(axis=0), bis.std(axis=0)
-        (line,) = ax.plot(t_min, mean, label=f"{controller_label(name)} (n = {len(rs)})")
+        s = summaries[name]
+        assert s.t_s is not None and s.bis_mean is not None
+        t_min = s.t_s / 60.0
+        mean, std = s.bis_mean, s.bis_std
+        (line,) = ax.plot(t_min, mean, label=f"{controller_label(name)} (n = {len(s.metrics)})")
         ax.fill_between(t_min, mean - std, mean + std, color=line.get_color(), alpha=0.2)
     for y, style in BIS_GUIDES:
         ax.axhline(y, color="grey", lw=0.8, ls=style)
@@ -568,7 +661,9 @@ def write_figures(out: Path, by_controller: dict[str, list[PatientResult]]) -> l
 
     fig, axes = plt.subplots(3, len(names), figsize=(4.2 * len(names), 8), squeeze=False)
     for col, name in enumerate(names):
-        r = _worst(by_controller[name])
+        worst = summaries[name].worst
+        assert worst is not None
+        r = load_result(result_path(out, name, worst[1]))
         t_min = r.t_s / 60.0
         a = axes[0, col]
         a.plot(t_min, r.bis)
@@ -626,13 +721,21 @@ def run_study(
     *,
     progress: bool = True,
     command_line: Sequence[str] | None = None,
+    scheduler: str | None = None,
+    dashboard: bool = False,
 ) -> StudyOutcome:
     """Run (or resume) a study and write its outputs (module docstring).
+
+    ``jobs`` 1 and no ``scheduler``: in this process; ``jobs`` N > 1: on a local dask cluster
+    of N worker processes; ``scheduler`` (``tcp://HOST:PORT``): on that dask cluster's workers
+    (``jobs`` is then not used). ``dashboard``: the local cluster's dashboard, on 127.0.0.1.
 
     Raises
     ------
     StudyError
         A bad argument, or ``out`` holds another study.
+    ClusterError
+        The scheduler cannot be reached, or a task was lost with its workers too often.
     """
     start = time.perf_counter()
     controllers = tuple(controllers)
@@ -645,6 +748,13 @@ def run_study(
         raise StudyError(f"patients: {n_patients} is outside 1..{MAX_PATIENTS}")
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise StudyError(f"jobs: must be an integer >= 1, got {jobs!r}")
+    if scheduler is not None:
+        from tiva_hil.study_dask import ClusterError, check_scheduler_address
+
+        try:
+            check_scheduler_address(scheduler)
+        except ClusterError as exc:
+            raise StudyError(str(exc)) from None
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise StudyError(f"out: {out} exists and is not a folder")
@@ -662,7 +772,7 @@ def run_study(
     if todo:
         _warm_solvers(config, sorted({c for c, _ in todo}))
     run_start = time.perf_counter()
-    walls = _execute(config, todo, out, jobs, progress)
+    walls, runner = _execute(config, todo, out, jobs, progress, scheduler, dashboard)
     run_s = time.perf_counter() - run_start
 
     _write_folder_study(out, table_controllers, table_patients)
@@ -671,20 +781,15 @@ def run_study(
         for c in table_controllers
         if (n := sum(1 for i in range(table_patients) if not result_path(out, c, i).exists()))
     }
-    by_controller = {
-        c: [load_result(result_path(out, c, i)) for i in range(table_patients)]
-        for c in table_controllers
-        if c not in missing
-    }
-    if not by_controller:
+    complete = [c for c in table_controllers if c not in missing]
+    if not complete:
         raise StudyError(f"out: {out}: no controller has all its {table_patients} results")
-    table = markdown_table(
-        {controller_label(c): [r.metrics for r in rs] for c, rs in by_controller.items()}
-    )
     csv_path, table_path = out / "metrics.csv", out / "table.md"
-    write_csv(csv_path, [r for rs in by_controller.values() for r in rs])
+    summaries: dict[str, ControllerSummary] = {}
+    write_csv(csv_path, _results(out, complete, table_patients, summaries))
+    table = markdown_table({controller_label(c): s.metrics for c, s in summaries.items()})
     table_path.write_text(table)
-    figures = write_figures(out, by_controller)
+    figures = write_figures(out, summaries)
     wall_s = time.perf_counter() - start
     info = {
         "command_line": list(command_line) if command_line is not None else sys.argv,
@@ -693,6 +798,7 @@ def run_study(
         "patients": table_patients,
         "incomplete": missing,
         "jobs": jobs,
+        "runner": runner,
         "link": config.link,
         "controller_preset": config.controller_preset,
         "population_presets": {c: config.population_preset(c) for c in table_controllers},
@@ -714,7 +820,8 @@ def run_study(
     info_path = out / "study.json"
     # the earlier runs into this folder (a resumed study) keep their command lines and timings
     earlier = json.loads(info_path.read_text()).get("runs", []) if info_path.exists() else []
-    this_run = {k: info[k] for k in ("command_line", "jobs", "timings", "load_average_1_5_15_min")}
+    keys = ("command_line", "jobs", "runner", "timings", "load_average_1_5_15_min")
+    this_run = {k: info[k] for k in keys}
     this_run["controllers"] = list(controllers)
     info["runs"] = [*earlier, this_run]
     info_path.write_text(json.dumps(info, indent=2) + "\n")
@@ -724,7 +831,7 @@ def run_study(
         skipped=skipped,
         wall_s=wall_s,
         paths=(csv_path, table_path, *figures, info_path),
-        controllers=tuple(by_controller),
+        controllers=tuple(summaries),
         incomplete=missing,
     )
 
@@ -787,9 +894,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--jobs",
         type=_int_arg("jobs", 1, 256),
-        default=1,
+        default=None,
         metavar="N",
-        help="worker processes (default 1: in this process)",
+        help="worker processes of a local dask cluster on 127.0.0.1 (default 1: in this process)",
+    )
+    p.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="run on the workers of this dask scheduler (tcp://HOST:PORT) instead of --jobs",
+    )
+    p.add_argument(
+        "--dashboard",
+        action="store_true",
+        help="with --jobs N > 1: the local cluster's dashboard, on 127.0.0.1 (a free port)",
     )
     p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
     p.add_argument(
@@ -812,6 +930,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _main(args: argparse.Namespace) -> int:
+    if args.scheduler is not None and args.jobs is not None:
+        print(
+            f"tiva-hil study: error: jobs: the workers are the scheduler's "
+            f"({args.scheduler}); --jobs {args.jobs} is for a local cluster, give one of them",
+            file=sys.stderr,
+        )
+        return 2
     try:
         config = StudyConfig(
             preset=args.preset, seed=args.seed, minutes=args.minutes, solver=args.solver
@@ -821,13 +946,18 @@ def _main(args: argparse.Namespace) -> int:
             args.controllers,
             args.patients,
             args.out,
-            args.jobs,
+            args.jobs or 1,
             progress=not args.no_progress,
             command_line=sys.argv,
+            scheduler=args.scheduler,
+            dashboard=args.dashboard,
         )
     except StudyError as exc:
         print(f"tiva-hil study: error: {exc}", file=sys.stderr)
         return 2
+    except TivaHilError as exc:  # the cluster: unreachable, or a task lost too often
+        print(f"tiva-hil study: error: {exc}", file=sys.stderr)
+        return 3
     print(outcome.table, end="")
     for name, n in outcome.incomplete.items():
         print(
