@@ -74,18 +74,23 @@ def check_scheduler_address(address: str) -> str:
 
 @contextlib.contextmanager
 def open_client(
-    jobs: int | None, scheduler: str | None, *, dashboard: bool = False
+    jobs: int | None,
+    scheduler: str | None,
+    *,
+    dashboard: bool = False,
+    connect_timeout_s: float = CONNECT_TIMEOUT_S,
 ) -> Iterator[Client]:
     """A client of the named scheduler, or of a local cluster of ``jobs`` worker processes
-    (one thread each, every server on 127.0.0.1; its dashboard on 127.0.0.1 at a free port when
-    ``dashboard``, else none), closed (the local cluster shut down) on leaving."""
+    (one thread each, every server on 127.0.0.1 at a free port; the dashboard's pages only when
+    ``dashboard``), closed (the local cluster shut down) on leaving."""
     if scheduler is not None:
         check_scheduler_address(scheduler)
         try:
-            client = Client(scheduler, timeout=CONNECT_TIMEOUT_S, set_as_default=False)
+            client = Client(scheduler, timeout=connect_timeout_s, set_as_default=False)
         except (OSError, TimeoutError) as exc:
             raise ClusterError(
-                f"scheduler: cannot connect to {scheduler} within {CONNECT_TIMEOUT_S:g} s ({exc})"
+                f"scheduler: cannot connect to {scheduler} within {connect_timeout_s:g} s "
+                f"({type(exc).__name__})"
             ) from None
         with client:
             yield client
@@ -98,8 +103,11 @@ def open_client(
         processes=True,
         host=LOCAL_HOST,
         protocol="tcp://",
-        dashboard_address=f"{LOCAL_HOST}:0" if dashboard else None,
-        worker_dashboard_address=None,
+        # the scheduler's HTTP server (health and metrics; the dashboard's pages only when
+        # asked for) at a free port of 127.0.0.1, not at dask's fixed default :8787
+        dashboard_address=f"{LOCAL_HOST}:0",
+        scheduler_kwargs={"dashboard": dashboard},
+        worker_dashboard_address=None,  # the workers' HTTP servers: on their host, 127.0.0.1
         silence_logs=logging.ERROR,
     )
     with cluster, Client(cluster, set_as_default=False) as client:
