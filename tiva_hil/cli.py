@@ -15,6 +15,7 @@ SUBCOMMAND_MODULES: tuple[str, ...] = (
     "tiva_hil.sessions",
     "tiva_hil.report",
     "tiva_hil.study",
+    "tiva_hil.sweep",
     "tiva_hil.view",
     "tiva_hil.replay",
     "tiva_hil.campaign",

@@ -67,6 +67,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
+import dataclasses
 import io
 import itertools
 import json
@@ -85,6 +86,7 @@ from typing import IO, Any, Literal, Protocol
 import numpy as np
 
 from controllers.base import Fallback
+from controllers.pid import PidController, PidParameters
 from controllers.registry import (
     CONTROLLER_NAMES,
     check_controller_name,
@@ -118,6 +120,55 @@ class StudyError(TivaHilError, ValueError):
     """A bad study argument or an output folder that belongs to another study."""
 
 
+#: The PID's tunable parameters (fields of :class:`controllers.pid.PidParameters`), with the
+#: range a value must be in: (low, high, whether low itself is allowed).
+PID_TUNING: dict[str, tuple[float, float, bool]] = {
+    "kp": (0.0, 1.0, False),
+    "ti_s": (0.0, 1e5, False),
+    "td_s": (0.0, 1e4, True),
+    "n_filter": (0.0, 1e3, False),
+    "ratio_ug_per_mg": (0.0, 100.0, True),
+}
+#: The MPCs' tunable parameters (arguments of :func:`controllers.registry.make_controller`).
+MPC_TUNING: dict[str, tuple[str, ...] | tuple[int, int]] = {
+    "first_update_step": (1, 10_000),
+    "hysteresis": ("ramp", "constant"),
+}
+
+
+def tuning_names(controller: str) -> frozenset[str]:
+    """The parameters a sweep may set for ``controller``."""
+    if controller == "pid":
+        return frozenset(PID_TUNING)
+    if controller == "nmpc":
+        return frozenset({"first_update_step"})
+    if controller == "mmpc":
+        return frozenset(MPC_TUNING)
+    return frozenset()
+
+
+def check_tuning(name: str, value: object) -> None:
+    """A :class:`StudyError` naming the parameter, its limit and the value if it is not one."""
+    if name in PID_TUNING:
+        low, high, closed = PID_TUNING[name]
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise StudyError(f"tuning: {name} must be a number, got {value!r}")
+        above = low <= value if closed else low < value
+        if not (math.isfinite(value) and above and value <= high):
+            raise StudyError(
+                f"tuning: {name} must be in {'[' if closed else '('}{low:g}, {high:g}], got {value}"
+            )
+    elif name == "first_update_step":
+        if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 10_000:
+            raise StudyError(f"tuning: {name} must be an integer in 1..10000, got {value!r}")
+    elif name == "hysteresis":
+        if value not in MPC_TUNING["hysteresis"]:
+            raise StudyError(f"tuning: hysteresis must be 'ramp' or 'constant', got {value!r}")
+    else:
+        known = sorted({*PID_TUNING, *MPC_TUNING})
+        raise StudyError(f"tuning: unknown parameter {name!r}, expected one of {known}")
+
+
 @dataclass(frozen=True)
 class StudyConfig:
     """What a study's results depend on (pinned in ``study_config.json``).
@@ -132,12 +183,18 @@ class StudyConfig:
         Simulated induction time, min; a whole number of 2 s (the MPCs' Ts).
     solver
         NLP method of the MPCs: "sqp" (compiled SQP) or "ipopt" (the reference).
+    tuning
+        The controllers' parameters that differ from their preset, as (name, value) pairs
+        (a point of a sweep, :mod:`tiva_hil.sweep`): the PID's :data:`PID_TUNING` fields, the
+        MPCs' :data:`MPC_TUNING` (``hysteresis`` the MMPC's only). Empty: the preset's
+        controllers (and ``study_config.json`` without the key, as before tuning existed).
     """
 
     preset: str = DEFAULT_PRESET
     seed: int = 0
     minutes: float = 10.0
     solver: Literal["sqp", "ipopt"] = "sqp"
+    tuning: tuple[tuple[str, float | int | str], ...] = ()
 
     def __post_init__(self) -> None:
         if self.preset not in STUDY_PRESETS:
@@ -164,6 +221,28 @@ class StudyConfig:
             raise StudyError(
                 f"solver: unknown {self.solver!r}, expected one of {list(SOLVER_METHODS)}"
             )
+        names = [name for name, _ in self.tuning]
+        if len(set(names)) != len(names):
+            raise StudyError(f"tuning: a parameter is given twice in {names}")
+        for name, value in self.tuning:
+            check_tuning(name, value)
+
+    def pinned(self) -> dict[str, Any]:
+        """What ``study_config.json`` pins: the fields, ``tuning`` (a mapping) only if any."""
+        pinned = {k: v for k, v in asdict(self).items() if k != "tuning"}
+        if self.tuning:
+            pinned["tuning"] = dict(self.tuning)
+        return pinned
+
+    def check_tuning_applies(self, controller: str) -> None:
+        """A :class:`StudyError` if a tuned parameter is not one of ``controller``'s."""
+        allowed = tuning_names(controller)
+        for name, _ in self.tuning:
+            if name not in allowed:
+                raise StudyError(
+                    f"tuning: {name} is not a parameter of the {controller} controller, "
+                    f"expected one of {sorted(allowed)}"
+                )
 
     @property
     def duration_s(self) -> float:
@@ -219,12 +298,16 @@ def _loop_settings(config: StudyConfig, controller_ts_s: float) -> LoopSettings:
 
 def _build(config: StudyConfig, controller: str, index: int) -> tuple[PatientDraw, Any]:
     draw = draw_patient(config.seed, index, config.population_preset(controller))
+    tuning: dict[str, Any] = dict(config.tuning)
+    if controller == "pid" and tuning:
+        return draw, PidController(dataclasses.replace(PidParameters(), **tuning))
     ctrl = make_controller(
         controller,  # type: ignore[arg-type]
         None,
         config.controller_preset,
         nominal=draw.nominal,
         solver_method=config.solver,
+        **tuning,
     )
     return draw, ctrl
 
@@ -356,10 +439,11 @@ def load_result(path: Path) -> PatientResult:
 def _pin_config(out: Path, config: StudyConfig) -> None:
     """Write ``study_config.json``, or check that the folder's study is this one."""
     path = out / CONFIG_FILE
-    wanted = asdict(config)
+    wanted = config.pinned()
     if path.exists():
         found = json.loads(path.read_text())
-        for key, value in wanted.items():
+        for key in (*wanted, "tuning"):
+            value = wanted.get(key)
             if found.get(key) != value:
                 raise StudyError(
                     f"out: {out} holds a study with {key} = {found.get(key)!r}, this run has "
@@ -742,6 +826,8 @@ def run_study(
     if not controllers:
         raise StudyError("controllers: at least one controller is needed, got none")
     parse_controllers(",".join(controllers))
+    for c in controllers:
+        config.check_tuning_applies(c)
     if isinstance(n_patients, bool) or not isinstance(n_patients, int):
         raise StudyError(f"patients: must be an integer, got {n_patients!r}")
     if not 1 <= n_patients <= MAX_PATIENTS:
@@ -793,7 +879,7 @@ def run_study(
     wall_s = time.perf_counter() - start
     info = {
         "command_line": list(command_line) if command_line is not None else sys.argv,
-        "config": asdict(config),
+        "config": config.pinned(),
         "controllers": list(table_controllers),
         "patients": table_patients,
         "incomplete": missing,

@@ -1,0 +1,391 @@
+"""``tiva-hil sweep``: a grid over a controller's parameters, each point a study on the same
+patients, and a table and a Pareto figure (TT against US) of the points.
+
+::
+
+    tiva-hil sweep --controller pid --grid kp=0.02,0.032,0.045 --grid td_s=0,14.7
+                   --patients 100 --seed S --out DIR [--jobs N | --scheduler tcp://HOST:PORT]
+                   [--minutes 10] [--preset default|aubouin2023-legacy] [--solver sqp|ipopt]
+
+The grid
+    Each ``--grid NAME=V1,V2,...`` is one axis; the points are every combination, in the order
+    given (the last axis fastest). The PID's parameters: ``kp``, ``ti_s``, ``td_s``, ``n_filter``,
+    ``ratio_ug_per_mg`` (:data:`tiva_hil.study.PID_TUNING`); the MPCs': ``first_update_step``, and
+    for the MMPC ``hysteresis`` (``ramp``, ``constant``). The MPCs' R weight is a constant of
+    :mod:`controllers.registry` (a new weight is another compiled NLP) and is not a parameter
+    here.
+
+Work
+    Each point is a :func:`tiva_hil.study.run_study` of the one controller into
+    ``DIR/points/<k>_<name>=<value>_...``, its tuning pinned in that folder's
+    ``study_config.json``: every point has the same patients (seed, preset, ``--patients``), and
+    an interrupted sweep resumes point by point, patient by patient. With ``--jobs N`` one local
+    cluster serves every point; ``--scheduler`` sends every point to that cluster.
+
+Outputs (in DIR)
+    ``sweep.csv`` and ``sweep.md`` (one row per point: its parameters, TT mean and max, US
+    mean and max, BIS_NADIR min, the patients that did not reach TT, whether the point is on the
+    Pareto front of mean TT and mean US; a point where a patient did not reach TT is not on it),
+    ``pareto.png`` (mean TT against mean US, the front joined).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import itertools
+import math
+import sys
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from controllers.registry import CONTROLLER_NAMES, controller_label
+from patient_emulator.models.population import DEFAULT_PRESET
+from protocols.errors import TivaHilError
+from tiva_hil.study import (
+    MAX_PATIENTS,
+    PID_TUNING,
+    SOLVER_METHODS,
+    STUDY_PRESETS,
+    StudyConfig,
+    StudyError,
+    check_tuning,
+    run_study,
+    tuning_names,
+)
+
+Value = float | int | str
+Point = tuple[tuple[str, Value], ...]
+#: At most this many points in a grid.
+MAX_POINTS = 1000
+
+
+def _value(name: str, text: str) -> Value:
+    if name in PID_TUNING:
+        try:
+            return float(text)
+        except ValueError:
+            raise StudyError(f"grid: {name} expects numbers, got {text!r}") from None
+    if name == "first_update_step":
+        try:
+            return int(text)
+        except ValueError:
+            raise StudyError(f"grid: {name} expects integers, got {text!r}") from None
+    return text
+
+
+def parse_grid(controller: str, axes: Sequence[str]) -> list[tuple[str, list[Value]]]:
+    """``["kp=0.02,0.03", "td_s=0,14.7"]`` -> the axes, each value checked for ``controller``."""
+    if not axes:
+        raise StudyError("grid: at least one --grid NAME=V1,V2,... is needed, got none")
+    allowed = tuning_names(controller)
+    parsed: list[tuple[str, list[Value]]] = []
+    for axis in axes:
+        name, sep, values = axis.partition("=")
+        name = name.strip()
+        if not sep or not values.strip():
+            raise StudyError(f"grid: expected NAME=V1,V2,..., got {axis!r}")
+        if name not in allowed:
+            raise StudyError(
+                f"grid: {name} is not a parameter of the {controller} controller, expected one "
+                f"of {sorted(allowed)}"
+            )
+        if name in (n for n, _ in parsed):
+            raise StudyError(f"grid: {name} is given twice")
+        typed = [_value(name, v.strip()) for v in values.split(",")]
+        if len(set(typed)) != len(typed):
+            raise StudyError(f"grid: {name} repeats a value in {values!r}")
+        for v in typed:
+            check_tuning(name, v)
+        parsed.append((name, typed))
+    n_points = math.prod(len(v) for _, v in parsed)
+    if n_points > MAX_POINTS:
+        raise StudyError(f"grid: {n_points} points, more than the limit {MAX_POINTS}")
+    return parsed
+
+
+def grid_points(axes: Sequence[tuple[str, Sequence[Value]]]) -> list[Point]:
+    """Every combination of the axes' values, the last axis fastest."""
+    names = [n for n, _ in axes]
+    return [
+        tuple(zip(names, combo, strict=True)) for combo in itertools.product(*(v for _, v in axes))
+    ]
+
+
+def point_folder(k: int, point: Point) -> str:
+    return f"{k:03d}_" + "_".join(
+        f"{n}={v:g}" if isinstance(v, float) else f"{n}={v}" for n, v in point
+    )
+
+
+@dataclass(frozen=True)
+class PointSummary:
+    """One point's study, summarised (the means over the patients that reached TT)."""
+
+    point: Point
+    folder: str
+    tt_mean_min: float
+    tt_max_min: float
+    tt_not_reached: int
+    us_mean: float
+    us_max: float
+    bis_nadir_min: float
+    patients: int
+    pareto: bool = False
+
+
+def _summarise(point: Point, folder: Path) -> PointSummary:
+    with (folder / "metrics.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    tt = np.array([float(r["tt_min"]) for r in rows])
+    us = np.array([float(r["us"]) for r in rows])
+    nadir = np.array([float(r["bis_nadir"]) for r in rows])
+    reached = tt[np.isfinite(tt)]
+    return PointSummary(
+        point=point,
+        folder=folder.name,
+        tt_mean_min=float(reached.mean()) if reached.size else math.nan,
+        tt_max_min=float(reached.max()) if reached.size else math.nan,
+        tt_not_reached=int(tt.size - reached.size),
+        us_mean=float(us.mean()),
+        us_max=float(us.max()),
+        bis_nadir_min=float(nadir.min()),
+        patients=len(rows),
+    )
+
+
+def pareto_front(points: Sequence[PointSummary]) -> list[bool]:
+    """Whether each point is on the front of (mean TT, mean US), both the lower the better; a
+    point where a patient did not reach TT is not (its mean TT is over fewer patients)."""
+
+    def dominates(b: PointSummary, a: PointSummary) -> bool:
+        return (
+            b.tt_mean_min <= a.tt_mean_min
+            and b.us_mean <= a.us_mean
+            and (b.tt_mean_min < a.tt_mean_min or b.us_mean < a.us_mean)
+        )
+
+    valid = [math.isfinite(p.tt_mean_min) and p.tt_not_reached == 0 for p in points]
+    return [
+        valid[i] and not any(valid[j] and dominates(points[j], a) for j in range(len(points)))
+        for i, a in enumerate(points)
+    ]
+
+
+COLUMNS = ("TT mean min", "TT max min", "TT not reached", "US mean", "US max", "BIS_NADIR min")
+
+
+def _cells(s: PointSummary) -> list[str]:
+    return [
+        f"{s.tt_mean_min:.2f}",
+        f"{s.tt_max_min:.2f}",
+        f"{s.tt_not_reached}/{s.patients}",
+        f"{s.us_mean:.2f}",
+        f"{s.us_max:.2f}",
+        f"{s.bis_nadir_min:.2f}",
+    ]
+
+
+def write_outputs(out: Path, controller: str, summaries: Sequence[PointSummary]) -> list[Path]:
+    names = [n for n, _ in summaries[0].point]
+    md = out / "sweep.md"
+    lines = [
+        "| " + " | ".join([*names, *COLUMNS, "Pareto"]) + " |",
+        "|" + "---|" * (len(names) + len(COLUMNS) + 1),
+    ]
+    for s in summaries:
+        params = [str(v) for _, v in s.point]
+        lines.append("| " + " | ".join([*params, *_cells(s), "yes" if s.pareto else ""]) + " |")
+    md.write_text("\n".join(lines) + "\n")
+    table = out / "sweep.csv"
+    with table.open("w", newline="") as f:
+        w = csv.writer(f)
+        head = ["tt_mean_min", "tt_max_min", "tt_not_reached", "us_mean", "us_max"]
+        w.writerow(["point", *names, *head, "bis_nadir_min", "patients", "pareto"])
+        for s in summaries:
+            values = (s.tt_mean_min, s.tt_max_min, s.tt_not_reached, s.us_mean, s.us_max)
+            w.writerow(
+                [
+                    s.folder,
+                    *(v for _, v in s.point),
+                    *(repr(v) for v in values),
+                    repr(s.bis_nadir_min),
+                    s.patients,
+                    int(s.pareto),
+                ]
+            )
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 5))
+    tt = np.array([s.tt_mean_min for s in summaries])
+    us = np.array([s.us_mean for s in summaries])
+    ax.scatter(tt, us, color="tab:grey", label="points")
+    front = sorted((s for s in summaries if s.pareto), key=lambda s: s.tt_mean_min)
+    ax.plot(
+        [s.tt_mean_min for s in front],
+        [s.us_mean for s in front],
+        "o-",
+        color="tab:red",
+        label="Pareto front",
+    )
+    for s in summaries:
+        label = ", ".join(f"{n}={v:g}" if isinstance(v, float) else f"{n}={v}" for n, v in s.point)
+        ax.annotate(
+            label, (s.tt_mean_min, s.us_mean), fontsize=7, xytext=(4, 4), textcoords="offset points"
+        )
+    ax.set(
+        xlabel="TT, mean (min)",
+        ylabel="US, mean",
+        title=f"{controller_label(controller)} sweep, {summaries[0].patients} patients a point",
+    )
+    ax.legend()
+    fig.tight_layout()
+    figure = out / "pareto.png"
+    fig.savefig(figure, dpi=120)
+    plt.close(fig)
+    return [table, md, figure]
+
+
+@dataclass(frozen=True)
+class SweepOutcome:
+    summaries: tuple[PointSummary, ...]
+    paths: tuple[Path, ...]
+    table: str
+
+
+@contextlib.contextmanager
+def _scheduler_for(jobs: int, scheduler: str | None) -> Iterator[str | None]:
+    """The scheduler every point goes to: the named one, a local cluster's (``jobs`` > 1,
+    started once for all points), or none (in-process)."""
+    if scheduler is not None or jobs == 1:
+        yield scheduler
+        return
+    from tiva_hil import study_dask
+
+    with study_dask.open_client(jobs, None) as client:
+        assert client.scheduler is not None
+        yield client.scheduler.address
+
+
+def run_sweep(
+    config: StudyConfig,
+    controller: str,
+    axes: Sequence[tuple[str, Sequence[Value]]],
+    n_patients: int,
+    out: Path,
+    jobs: int = 1,
+    *,
+    scheduler: str | None = None,
+    progress: bool = True,
+) -> SweepOutcome:
+    """Run (or resume) every point of the grid, then write the sweep's outputs (docstring)."""
+    if controller not in CONTROLLER_NAMES:
+        raise StudyError(f"controller: {controller!r} is not one of {list(CONTROLLER_NAMES)}")
+    if config.tuning:
+        raise StudyError(f"tuning: a sweep sets it per point, got {config.tuning!r}")
+    points = grid_points(axes)
+    out = Path(out)
+    summaries = []
+    with _scheduler_for(jobs, scheduler) as address:
+        for k, point in enumerate(points):
+            folder = out / "points" / point_folder(k, point)
+            if progress:
+                print(f"sweep: point {k + 1}/{len(points)} {folder.name}", file=sys.stderr)
+            run_study(
+                replace(config, tuning=point),
+                (controller,),
+                n_patients,
+                folder,
+                progress=progress,
+                scheduler=address,
+                command_line=sys.argv,
+            )
+            summaries.append(_summarise(point, folder))
+    front = pareto_front(summaries)
+    summaries = [replace(s, pareto=p) for s, p in zip(summaries, front, strict=True)]
+    paths = write_outputs(out, controller, summaries)
+    return SweepOutcome(tuple(summaries), tuple(paths), (out / "sweep.md").read_text())
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    from tiva_hil.study import _int_arg, _minutes_arg
+
+    p = subparsers.add_parser(
+        "sweep",
+        help="a grid over a controller's parameters, each point a study on the same patients",
+        description=__doc__.split("\n\n")[0],
+    )
+    p.add_argument("--controller", choices=CONTROLLER_NAMES, required=True)
+    p.add_argument(
+        "--grid",
+        action="append",
+        default=[],
+        metavar="NAME=V1,V2",
+        help="one axis of the grid (repeat for more), e.g. kp=0.02,0.032",
+    )
+    p.add_argument(
+        "--patients",
+        type=_int_arg("patients", 1, MAX_PATIENTS),
+        default=100,
+        metavar="N",
+        help="patients a point (default 100)",
+    )
+    p.add_argument("--seed", type=_int_arg("seed", 0), default=0)
+    p.add_argument("--jobs", type=_int_arg("jobs", 1, 256), default=None, metavar="N")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS")
+    p.add_argument("--out", required=True, type=Path, metavar="DIR")
+    p.add_argument("--preset", choices=STUDY_PRESETS, default=DEFAULT_PRESET)
+    p.add_argument("--minutes", type=_minutes_arg, default=10.0)
+    p.add_argument("--solver", choices=SOLVER_METHODS, default="sqp")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_main)
+
+
+def _main(args: argparse.Namespace) -> int:
+    if args.scheduler is not None and args.jobs is not None:
+        print(
+            "tiva-hil sweep: error: jobs: give --jobs (a local cluster) or --scheduler, not both",
+            file=sys.stderr,
+        )
+        return 2
+    try:
+        config = StudyConfig(
+            preset=args.preset, seed=args.seed, minutes=args.minutes, solver=args.solver
+        )
+        axes = parse_grid(args.controller, args.grid)
+        outcome = run_sweep(
+            config,
+            args.controller,
+            axes,
+            args.patients,
+            args.out,
+            args.jobs or 1,
+            scheduler=args.scheduler,
+            progress=not args.no_progress,
+        )
+    except StudyError as exc:
+        print(f"tiva-hil sweep: error: {exc}", file=sys.stderr)
+        return 2
+    except TivaHilError as exc:
+        print(f"tiva-hil sweep: error: {exc}", file=sys.stderr)
+        return 3
+    print(outcome.table, end="")
+    print(f"{len(outcome.summaries)} points; outputs in {args.out}")
+    return 0
+
+
+__all__ = [
+    "PointSummary",
+    "SweepOutcome",
+    "grid_points",
+    "pareto_front",
+    "parse_grid",
+    "run_sweep",
+]
