@@ -8,10 +8,13 @@ choice, default / single-threaded BLAS is what OpenBLAS's thread pool costs on t
 of the loop (its threads wake up and spin for every call, e.g. the patient's ``expm``; with 2
 workers on 2 cores they only compete). The single-threaded run sets ``OPENBLAS_NUM_THREADS=1``
 for the worker processes it spawns, so it needs ``--jobs`` >= 2 (with 1 job the study runs in
-this process, whose BLAS is already loaded). Prints each run's per-patient wall and CPU time per
-controller (from study.json), the extrapolation to 500 patients from the CPU time (what an
-otherwise idle machine would take; the wall time depends on what else runs), the load average,
-and the tables (which must be equal: the runs differ in speed only).
+this process, whose BLAS is already loaded). Since the study runs on dask, whose nannies start
+their workers with ``OPENBLAS_NUM_THREADS=1`` by default, the two SQP runs measure the same
+set-up (a ratio near 1); the pair is kept to catch a change of that default. Prints each run's
+per-patient wall and CPU time per controller (from study.json), the extrapolation to 500
+patients from the CPU time (what an otherwise idle machine would take; the wall time depends on
+what else runs), the load average, and the tables (which must be equal: the runs differ in speed
+only).
 
 Run: ``.venv/bin/python bench/bench_study.py [--patients 20] [--jobs 2] [--minutes 10]
 [--no-ipopt]``

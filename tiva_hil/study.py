@@ -512,7 +512,8 @@ def _warm_solvers(config: StudyConfig, controllers: Sequence[str]) -> None:
 
 @contextlib.contextmanager
 def _single_threaded_blas_in_children() -> Iterator[None]:
-    """Spawned workers start with one OpenBLAS thread each: the jobs are the parallelism, and
+    """Spawned workers start with one OpenBLAS thread each (dask's nannies set it too, by
+    default: ``distributed.nanny.pre-spawn-environ``): the jobs are the parallelism, and
     with its default threads OpenBLAS makes each worker's small expm calls fight for the cores
     (a 20-patient study: 25 % less wall time; results identical). A value the user set stays."""
     saved = os.environ.get("OPENBLAS_NUM_THREADS")
@@ -589,6 +590,8 @@ def _task(config: StudyConfig, controller: str, index: int) -> tuple[bytes, floa
 #: Tasks in flight per worker thread: enough to keep every worker busy between two results,
 #: few enough that the client holds no more than a window of results, whatever the population.
 _TASKS_PER_THREAD = 4
+#: ... and at least this many, for the workers that join a cluster after the study started.
+_MIN_WINDOW = 32
 
 
 def _execute(
@@ -625,7 +628,11 @@ def _execute(
             study_dask.Warmup("tiva-hil-study-solvers", _warm_solvers, config, controllers)
         )
         info = client.scheduler_info()
-        threads = sum(int(w.get("nthreads", 1)) for w in info["workers"].values()) or 1
+        if not info["workers"]:
+            print(f"study: waiting for a worker of {client.scheduler.address}", file=sys.stderr)
+            client.wait_for_workers(1)
+            info = client.scheduler_info()
+        threads = sum(int(w.get("nthreads", 1)) for w in info["workers"].values())
         runner = {
             "runner": "dask.distributed",
             "scheduler": scheduler or "local cluster",
@@ -636,7 +643,11 @@ def _execute(
         items = (((c, i), (config, c, i)) for c, i in tasks)
         with contextlib.closing(study_progress(len(tasks), progress)) as bar:
             for name, result in study_dask.map_unordered(
-                client, _task, items, window=_TASKS_PER_THREAD * threads, key_prefix="study"
+                client,
+                _task,
+                items,
+                window=max(_TASKS_PER_THREAD * threads, _MIN_WINDOW),
+                key_prefix="study",
             ):
                 controller, index = name  # type: ignore[misc]
                 data, wall_s, cpu_s = result
