@@ -2,7 +2,8 @@
 
 ::
 
-    tiva-hil study --controllers pid,nmpc,mmpc --patients 500 --seed S --jobs N --out DIR
+    tiva-hil study --controllers pid,nmpc,mmpc --patients 500 --seed S --out DIR
+                   [--jobs N | --scheduler tcp://HOST:PORT] [--dashboard]
                    [--preset default|aubouin2023-legacy] [--minutes 10] [--solver sqp|ipopt]
 
 Presets
@@ -17,17 +18,25 @@ Presets
     stepped at the controller's Ts, as the paper's simulator did.
 
 Work
-    One task per (controller, patient), run by ``--jobs`` processes (``concurrent.futures``;
-    ``--jobs 1`` runs in this process). Each process builds each NLP solver once
-    (``controllers.registry.shared_solver``; the compiled library is cached on disk and compiled in
-    the parent before the workers start) and reuses it for all its patients.
+    One task per (controller, patient), on dask.distributed (:mod:`tiva_hil.study_dask`):
+    ``--jobs N`` starts a local cluster of N worker processes, one thread each, every server on
+    127.0.0.1; ``--scheduler ADDRESS`` sends the tasks to an existing cluster's workers; the same
+    code runs both. ``--jobs 1`` without a scheduler runs in this process, without dask. A task
+    returns its result file's content and this process writes it, so workers need no access to
+    DIR; at most a few tasks per worker thread are in flight, so this process's memory does not
+    grow with the population. A task lost with its worker is run again elsewhere. Each worker
+    builds or loads each NLP solver once, when it joins (a worker plugin;
+    ``controllers.registry.shared_solver``; the compiled library is cached on disk, compiled here
+    before a local cluster starts, and compiled once per machine under a file lock elsewhere),
+    and reuses it for all its patients.
 
 Resumable
     Each finished (controller, patient) is written at once to ``DIR/results/<controller>/
     p<index>.npz`` (written to a temporary file, then renamed). A rerun with the same study
-    (preset, seed, minutes, solver) skips the results that exist; an interrupted run loses at
-    most the patients in flight. ``DIR/study_config.json`` pins the study: a rerun with another
-    preset, seed, duration or solver into the same folder is refused.
+    (preset, seed, minutes, solver) skips the results that exist, whichever workers ran them;
+    an interrupted run loses at most the patients in flight. ``DIR/study_config.json`` pins the
+    study: a rerun with another preset, seed, duration or solver into the same folder is
+    refused.
 
 A folder keeps what it holds
     ``study_config.json`` also lists the folder's controllers and its population size. A run
@@ -56,19 +65,19 @@ the controller's sampling instants, the k-th stamped k Ts (the paper, "Loop orde
 from __future__ import annotations
 
 import argparse
-import concurrent.futures
 import contextlib
 import csv
+import dataclasses
+import io
 import itertools
 import json
 import math
-import multiprocessing
 import os
 import platform
 import sys
 import tempfile
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -77,6 +86,7 @@ from typing import IO, Any, Literal, Protocol
 import numpy as np
 
 from controllers.base import Fallback
+from controllers.pid import PidController, PidParameters
 from controllers.registry import (
     CONTROLLER_NAMES,
     check_controller_name,
@@ -110,6 +120,55 @@ class StudyError(TivaHilError, ValueError):
     """A bad study argument or an output folder that belongs to another study."""
 
 
+#: The PID's tunable parameters (fields of :class:`controllers.pid.PidParameters`), with the
+#: range a value must be in: (low, high, whether low itself is allowed).
+PID_TUNING: dict[str, tuple[float, float, bool]] = {
+    "kp": (0.0, 1.0, False),
+    "ti_s": (0.0, 1e5, False),
+    "td_s": (0.0, 1e4, True),
+    "n_filter": (0.0, 1e3, False),
+    "ratio_ug_per_mg": (0.0, 100.0, True),
+}
+#: The MPCs' tunable parameters (arguments of :func:`controllers.registry.make_controller`).
+MPC_TUNING: dict[str, tuple[str, ...] | tuple[int, int]] = {
+    "first_update_step": (1, 10_000),
+    "hysteresis": ("ramp", "constant"),
+}
+
+
+def tuning_names(controller: str) -> frozenset[str]:
+    """The parameters a sweep may set for ``controller``."""
+    if controller == "pid":
+        return frozenset(PID_TUNING)
+    if controller == "nmpc":
+        return frozenset({"first_update_step"})
+    if controller == "mmpc":
+        return frozenset(MPC_TUNING)
+    return frozenset()
+
+
+def check_tuning(name: str, value: object) -> None:
+    """A :class:`StudyError` naming the parameter, its limit and the value if it is not one."""
+    if name in PID_TUNING:
+        low, high, closed = PID_TUNING[name]
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise StudyError(f"tuning: {name} must be a number, got {value!r}")
+        above = low <= value if closed else low < value
+        if not (math.isfinite(value) and above and value <= high):
+            raise StudyError(
+                f"tuning: {name} must be in {'[' if closed else '('}{low:g}, {high:g}], got {value}"
+            )
+    elif name == "first_update_step":
+        if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 10_000:
+            raise StudyError(f"tuning: {name} must be an integer in 1..10000, got {value!r}")
+    elif name == "hysteresis":
+        if value not in MPC_TUNING["hysteresis"]:
+            raise StudyError(f"tuning: hysteresis must be 'ramp' or 'constant', got {value!r}")
+    else:
+        known = sorted({*PID_TUNING, *MPC_TUNING})
+        raise StudyError(f"tuning: unknown parameter {name!r}, expected one of {known}")
+
+
 @dataclass(frozen=True)
 class StudyConfig:
     """What a study's results depend on (pinned in ``study_config.json``).
@@ -124,12 +183,18 @@ class StudyConfig:
         Simulated induction time, min; a whole number of 2 s (the MPCs' Ts).
     solver
         NLP method of the MPCs: "sqp" (compiled SQP) or "ipopt" (the reference).
+    tuning
+        The controllers' parameters that differ from their preset, as (name, value) pairs
+        (a point of a sweep, :mod:`tiva_hil.sweep`): the PID's :data:`PID_TUNING` fields, the
+        MPCs' :data:`MPC_TUNING` (``hysteresis`` the MMPC's only). Empty: the preset's
+        controllers (and ``study_config.json`` without the key, as before tuning existed).
     """
 
     preset: str = DEFAULT_PRESET
     seed: int = 0
     minutes: float = 10.0
     solver: Literal["sqp", "ipopt"] = "sqp"
+    tuning: tuple[tuple[str, float | int | str], ...] = ()
 
     def __post_init__(self) -> None:
         if self.preset not in STUDY_PRESETS:
@@ -156,6 +221,28 @@ class StudyConfig:
             raise StudyError(
                 f"solver: unknown {self.solver!r}, expected one of {list(SOLVER_METHODS)}"
             )
+        names = [name for name, _ in self.tuning]
+        if len(set(names)) != len(names):
+            raise StudyError(f"tuning: a parameter is given twice in {names}")
+        for name, value in self.tuning:
+            check_tuning(name, value)
+
+    def pinned(self) -> dict[str, Any]:
+        """What ``study_config.json`` pins: the fields, ``tuning`` (a mapping) only if any."""
+        pinned = {k: v for k, v in asdict(self).items() if k != "tuning"}
+        if self.tuning:
+            pinned["tuning"] = dict(self.tuning)
+        return pinned
+
+    def check_tuning_applies(self, controller: str) -> None:
+        """A :class:`StudyError` if a tuned parameter is not one of ``controller``'s."""
+        allowed = tuning_names(controller)
+        for name, _ in self.tuning:
+            if name not in allowed:
+                raise StudyError(
+                    f"tuning: {name} is not a parameter of the {controller} controller, "
+                    f"expected one of {sorted(allowed)}"
+                )
 
     @property
     def duration_s(self) -> float:
@@ -211,12 +298,16 @@ def _loop_settings(config: StudyConfig, controller_ts_s: float) -> LoopSettings:
 
 def _build(config: StudyConfig, controller: str, index: int) -> tuple[PatientDraw, Any]:
     draw = draw_patient(config.seed, index, config.population_preset(controller))
+    tuning: dict[str, Any] = dict(config.tuning)
+    if controller == "pid" and tuning:
+        return draw, PidController(dataclasses.replace(PidParameters(), **tuning))
     ctrl = make_controller(
         controller,  # type: ignore[arg-type]
         None,
         config.controller_preset,
         nominal=draw.nominal,
         solver_method=config.solver,
+        **tuning,
     )
     return draw, ctrl
 
@@ -248,21 +339,24 @@ def _summary(record: LoopRecord) -> dict[str, Any]:
     }
 
 
-def _write_npz_atomic(path: Path, **arrays: Any) -> None:
+def _write_atomic(path: Path, data: bytes) -> None:
+    """``data`` into ``path`` through a temporary file of the same folder, then renamed: a
+    half-written file never has the result's name."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
+            f.write(data)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
 
 
-def run_one(config: StudyConfig, controller: str, index: int, out: Path) -> tuple[float, float]:
-    """Simulate one (controller, patient), write its result file; returns its wall time and
-    its CPU time (this process), in s."""
+def compute_one(config: StudyConfig, controller: str, index: int) -> tuple[bytes, float, float]:
+    """Simulate one (controller, patient): its result file's content (``.npz``), its wall time
+    and its CPU time (this process), in s. Runs where the task runs (a worker); the caller
+    writes the file."""
     start, cpu_start = time.perf_counter(), time.process_time()
     draw, ctrl = _build(config, controller, index)
     record = run_closed_loop(draw.spec, ctrl, _loop_settings(config, ctrl.ts_s))
@@ -288,20 +382,24 @@ def run_one(config: StudyConfig, controller: str, index: int, out: Path) -> tupl
         "wall_s": wall_s,
         "cpu_s": cpu_s,
     }
-    _write_npz_atomic(
-        result_path(out, controller, index),
+    buffer = io.BytesIO()
+    np.savez(
+        buffer,
         t_s=np.array([r.t_s for r in ticks]),
         bis=record.controller_bis(),
         propofol_mg_s=np.array([r.commanded_propofol_mg_s for r in ticks]),
         remifentanil_ug_s=np.array([r.commanded_remifentanil_ug_s for r in ticks]),
         meta=np.array(json.dumps(meta)),
     )
+    return buffer.getvalue(), wall_s, cpu_s
+
+
+def run_one(config: StudyConfig, controller: str, index: int, out: Path) -> tuple[float, float]:
+    """Simulate one (controller, patient), write its result file; returns its wall time and
+    its CPU time (this process), in s."""
+    data, wall_s, cpu_s = compute_one(config, controller, index)
+    _write_atomic(result_path(out, controller, index), data)
     return wall_s, cpu_s
-
-
-def _worker(args: tuple[StudyConfig, str, int, str]) -> tuple[str, int, tuple[float, float]]:
-    config, controller, index, out = args
-    return controller, index, run_one(config, controller, index, Path(out))
 
 
 @dataclass(frozen=True)
@@ -341,10 +439,11 @@ def load_result(path: Path) -> PatientResult:
 def _pin_config(out: Path, config: StudyConfig) -> None:
     """Write ``study_config.json``, or check that the folder's study is this one."""
     path = out / CONFIG_FILE
-    wanted = asdict(config)
+    wanted = config.pinned()
     if path.exists():
         found = json.loads(path.read_text())
-        for key, value in wanted.items():
+        for key in (*wanted, "tuning"):
+            value = wanted.get(key)
             if found.get(key) != value:
                 raise StudyError(
                     f"out: {out} holds a study with {key} = {found.get(key)!r}, this run has "
@@ -413,7 +512,8 @@ def _warm_solvers(config: StudyConfig, controllers: Sequence[str]) -> None:
 
 @contextlib.contextmanager
 def _single_threaded_blas_in_children() -> Iterator[None]:
-    """Spawned workers start with one OpenBLAS thread each: the jobs are the parallelism, and
+    """Spawned workers start with one OpenBLAS thread each (dask's nannies set it too, by
+    default: ``distributed.nanny.pre-spawn-environ``): the jobs are the parallelism, and
     with its default threads OpenBLAS makes each worker's small expm calls fight for the cores
     (a 20-patient study: 25 % less wall time; results identical). A value the user set stays."""
     saved = os.environ.get("OPENBLAS_NUM_THREADS")
@@ -482,47 +582,95 @@ def study_progress(total: int, enabled: bool, stream: IO[str] | None = None) -> 
     )
 
 
+def _task(config: StudyConfig, controller: str, index: int) -> tuple[bytes, float, float]:
+    """One (controller, patient) on a worker (:func:`compute_one`)."""
+    return compute_one(config, controller, index)
+
+
+#: Tasks in flight per worker thread: enough to keep every worker busy between two results,
+#: few enough that the client holds no more than a window of results, whatever the population.
+_TASKS_PER_THREAD = 4
+#: ... and at least this many, for the workers that join a cluster after the study started.
+_MIN_WINDOW = 32
+
+
 def _execute(
-    config: StudyConfig, tasks: list[tuple[str, int]], out: Path, jobs: int, progress: bool
-) -> dict[str, list[tuple[float, float]]]:
-    """Run the tasks; per controller, the (wall, CPU) time in s of each computed patient."""
+    config: StudyConfig,
+    tasks: list[tuple[str, int]],
+    out: Path,
+    jobs: int,
+    progress: bool,
+    scheduler: str | None = None,
+    dashboard: bool = False,
+) -> tuple[dict[str, list[tuple[float, float]]], dict[str, Any]]:
+    """Run the tasks: in this process (``jobs`` 1, no scheduler), else on a dask cluster, a
+    local one of ``jobs`` workers or the ``scheduler``'s. Returns, per controller, the (wall,
+    CPU) time in s of each computed patient, and what ran them (for study.json)."""
     walls: dict[str, list[tuple[float, float]]] = {}
-    bar = study_progress(len(tasks), progress)
-    try:
-        if jobs == 1:
+    if scheduler is None and jobs == 1:
+        with contextlib.closing(study_progress(len(tasks), progress)) as bar:
             for controller, index in tasks:
                 walls.setdefault(controller, []).append(run_one(config, controller, index, out))
                 bar.update()
-            return walls
-        context = multiprocessing.get_context("spawn")
-        with (
-            _single_threaded_blas_in_children(),
-            concurrent.futures.ProcessPoolExecutor(jobs, mp_context=context) as pool,
-        ):
-            futures = [pool.submit(_worker, (config, c, i, str(out))) for c, i in tasks]
-            try:
-                for future in concurrent.futures.as_completed(futures):
-                    controller, _, wall = future.result()
-                    walls.setdefault(controller, []).append(wall)
-                    bar.update()
-            except BaseException:
-                pool.shutdown(wait=True, cancel_futures=True)
-                raise
-        return walls
-    finally:
-        bar.close()
+        return walls, {"runner": "this process", "workers": 1}
+    if not tasks:
+        return walls, {"runner": "none (nothing to compute)", "workers": 0}
+    from tiva_hil import study_dask
+
+    with (
+        _single_threaded_blas_in_children(),
+        study_dask.open_client(jobs, scheduler, dashboard=dashboard) as client,
+    ):
+        if client.dashboard_link and dashboard:
+            print(f"study: dashboard on {client.dashboard_link}", file=sys.stderr, flush=True)
+        controllers = sorted({c for c, _ in tasks})
+        client.register_plugin(
+            study_dask.Warmup("tiva-hil-study-solvers", _warm_solvers, config, controllers)
+        )
+        info = client.scheduler_info()
+        if not info["workers"]:
+            print(f"study: waiting for a worker of {client.scheduler.address}", file=sys.stderr)
+            client.wait_for_workers(1)
+            info = client.scheduler_info()
+        threads = sum(int(w.get("nthreads", 1)) for w in info["workers"].values())
+        runner = {
+            "runner": "dask.distributed",
+            "scheduler": scheduler or "local cluster",
+            "scheduler_address": client.scheduler.address,
+            "workers": len(info["workers"]),
+            "worker_threads": threads,
+        }
+        items = (((c, i), (config, c, i)) for c, i in tasks)
+        with contextlib.closing(study_progress(len(tasks), progress)) as bar:
+            for name, result in study_dask.map_unordered(
+                client,
+                _task,
+                items,
+                window=max(_TASKS_PER_THREAD * threads, _MIN_WINDOW),
+                key_prefix="study",
+            ):
+                controller, index = name  # type: ignore[misc]
+                data, wall_s, cpu_s = result
+                _write_atomic(result_path(out, controller, index), data)
+                walls.setdefault(controller, []).append((wall_s, cpu_s))
+                bar.update()
+    return walls, runner
 
 
-def write_csv(path: Path, results: Sequence[PatientResult]) -> None:
+def write_csv(path: Path, results: Iterable[PatientResult]) -> None:
+    """One row per result, written as they come (``results`` may be a generator: the file is
+    streamed, whatever the population)."""
     patient_keys: tuple[str, ...] = ("population_preset", "age_yr", "height_cm", "weight_kg")
     patient_keys += ("sex", "c50p_ug_ml", "c50r_ng_ml", "gamma")
-    summary_keys = tuple(results[0].meta["summary"]) if results else ()
+    stream = iter(results)
+    first = next(stream, None)
+    summary_keys = tuple(first.meta["summary"]) if first is not None else ()
     timing = ("wall_s", "cpu_s")
     header = ("controller", "patient", *METRIC_FIELDS, *patient_keys, *summary_keys, *timing)
     with path.open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(header)
-        for r in results:
+        for r in itertools.chain([first] if first is not None else [], stream):
             m = asdict(r.metrics)
             w.writerow(
                 [
@@ -536,9 +684,37 @@ def write_csv(path: Path, results: Sequence[PatientResult]) -> None:
             )
 
 
-def _worst(results: Sequence[PatientResult]) -> PatientResult:
-    """The largest undershoot: lowest BIS_NADIR (US = max(0, 45 - nadir)), then lowest index."""
-    return min(results, key=lambda r: (r.metrics.bis_nadir, r.index))
+class ControllerSummary:
+    """What the table and the figures need of one controller's results, gathered one result at
+    a time (nothing of a patient is kept but its metrics): the metrics, the BIS mean and
+    population std over time (Welford's update), the patient of the largest undershoot."""
+
+    def __init__(self) -> None:
+        self.metrics: list[InductionMetrics] = []
+        self.t_s: np.ndarray | None = None
+        self.bis_mean: np.ndarray | None = None
+        self._m2: np.ndarray | None = None
+        #: (BIS_NADIR, index) of the largest undershoot: lowest nadir, then lowest index
+        self.worst: tuple[float, int] | None = None
+
+    def add(self, r: PatientResult) -> None:
+        self.metrics.append(r.metrics)
+        bis = np.asarray(r.bis, dtype=float)
+        if self.bis_mean is None or self._m2 is None:
+            self.t_s = np.array(r.t_s, dtype=float)
+            self.bis_mean, self._m2 = bis.copy(), np.zeros_like(bis)
+        else:
+            delta = bis - self.bis_mean
+            self.bis_mean += delta / len(self.metrics)
+            self._m2 += delta * (bis - self.bis_mean)
+        key = (r.metrics.bis_nadir, r.index)
+        if self.worst is None or key < self.worst:
+            self.worst = key
+
+    @property
+    def bis_std(self) -> np.ndarray:
+        assert self._m2 is not None
+        return np.sqrt(self._m2 / len(self.metrics))
 
 
 #: each built-in controller's colour in the study figures (a user's controller takes the next
@@ -557,7 +733,19 @@ def controller_colors(names: Sequence[str]) -> dict[str, str]:
     return colors
 
 
-def bis_mean_std_figure(by_controller: dict[str, list[PatientResult]]) -> Any:
+def _results(
+    out: Path, controllers: Sequence[str], n_patients: int, into: dict[str, ControllerSummary]
+) -> Iterator[PatientResult]:
+    """Every controller's results from disk, one at a time, each added to its summary."""
+    for c in controllers:
+        summary = into[c] = ControllerSummary()
+        for i in range(n_patients):
+            r = load_result(result_path(out, c, i))
+            summary.add(r)
+            yield r
+
+
+def bis_mean_std_figure(summaries: dict[str, ControllerSummary]) -> Any:
     """``bis_mean_std.png``: each controller's mean BIS and its mean ± std band, in its own
     colour (the band edged in it, so that overlapping bands stay apart), the target 50 and the
     45-55 and 40-60 bands labelled; the legend right of the data."""
@@ -566,16 +754,17 @@ def bis_mean_std_figure(by_controller: dict[str, list[PatientResult]]) -> Any:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    colors = controller_colors(list(by_controller))
+    colors = controller_colors(list(summaries))
     fig, ax = plt.subplots(figsize=(10, 4.8), layout="constrained")
     draw_bis_guides(ax)
-    for name, rs in by_controller.items():
-        t_min = rs[0].t_s / 60.0
-        bis = np.stack([r.bis for r in rs])
-        mean, std = bis.mean(axis=0), bis.std(axis=0)
+    for name, s in summaries.items():
+        assert s.t_s is not None and s.bis_mean is not None
+        t_min = s.t_s / 60.0
+        mean, std = s.bis_mean, s.bis_std
         color = colors[name]
         label = controller_label(name)
-        ax.plot(t_min, mean, color=color, lw=1.8, label=f"{label} mean (n = {len(rs)})", zorder=4)
+        n = len(s.metrics)
+        ax.plot(t_min, mean, color=color, lw=1.8, label=f"{label} mean (n = {n})", zorder=4)
         ax.fill_between(
             t_min,
             mean - std,
@@ -593,16 +782,17 @@ def bis_mean_std_figure(by_controller: dict[str, list[PatientResult]]) -> Any:
     return fig
 
 
-def worst_undershoot_figure(by_controller: dict[str, list[PatientResult]]) -> Any:
+def worst_undershoot_figure(worst: dict[str, PatientResult]) -> Any:
     """``worst_undershoot.png``: per controller (a column, in its colour) its patient of the
-    largest undershoot: BIS with the target and bands, propofol, remifentanil; each row on one
-    y-scale for every controller, so that the columns compare at a glance."""
+    largest undershoot (``worst``, :attr:`ControllerSummary.worst`): BIS with the target and
+    bands, propofol, remifentanil; each row on one y-scale for every controller, so that the
+    columns compare at a glance."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    names = list(by_controller)
+    names = list(worst)
     colors = controller_colors(names)
     fig, axes = plt.subplots(
         3,
@@ -614,7 +804,7 @@ def worst_undershoot_figure(by_controller: dict[str, list[PatientResult]]) -> An
         layout="constrained",
     )
     for col, name in enumerate(names):
-        r = _worst(by_controller[name])
+        r = worst[name]
         t_min = r.t_s / 60.0
         color = colors[name]
         a = axes[0, col]
@@ -646,16 +836,28 @@ def worst_undershoot_figure(by_controller: dict[str, list[PatientResult]]) -> An
     return fig
 
 
-def write_figures(out: Path, by_controller: dict[str, list[PatientResult]]) -> list[Path]:
+def save_figures(
+    out: Path, summaries: dict[str, ControllerSummary], worst: dict[str, PatientResult]
+) -> list[Path]:
     """Write :func:`bis_mean_std_figure` and :func:`worst_undershoot_figure` into ``out``."""
     import matplotlib.pyplot as plt
 
     paths = [out / "bis_mean_std.png", out / "worst_undershoot.png"]
-    for path, build in zip(paths, (bis_mean_std_figure, worst_undershoot_figure), strict=True):
-        fig = build(by_controller)
+    for path, fig in zip(
+        paths, (bis_mean_std_figure(summaries), worst_undershoot_figure(worst)), strict=True
+    ):
         fig.savefig(path, dpi=120)
         plt.close(fig)
     return paths
+
+
+def write_figures(out: Path, summaries: dict[str, ControllerSummary]) -> list[Path]:
+    """The study's figures, each controller's worst patient read back from its result file."""
+    worst = {}
+    for name, s in summaries.items():
+        assert s.worst is not None
+        worst[name] = load_result(result_path(out, name, s.worst[1]))
+    return save_figures(out, summaries, worst)
 
 
 def _versions() -> dict[str, str]:
@@ -692,25 +894,42 @@ def run_study(
     *,
     progress: bool = True,
     command_line: Sequence[str] | None = None,
+    scheduler: str | None = None,
+    dashboard: bool = False,
 ) -> StudyOutcome:
     """Run (or resume) a study and write its outputs (module docstring).
+
+    ``jobs`` 1 and no ``scheduler``: in this process; ``jobs`` N > 1: on a local dask cluster
+    of N worker processes; ``scheduler`` (``tcp://HOST:PORT``): on that dask cluster's workers
+    (``jobs`` is then not used). ``dashboard``: the local cluster's dashboard, on 127.0.0.1.
 
     Raises
     ------
     StudyError
         A bad argument, or ``out`` holds another study.
+    ClusterError
+        The scheduler cannot be reached, or a task was lost with its workers too often.
     """
     start = time.perf_counter()
     controllers = tuple(controllers)
     if not controllers:
         raise StudyError("controllers: at least one controller is needed, got none")
     parse_controllers(",".join(controllers))
+    for c in controllers:
+        config.check_tuning_applies(c)
     if isinstance(n_patients, bool) or not isinstance(n_patients, int):
         raise StudyError(f"patients: must be an integer, got {n_patients!r}")
     if not 1 <= n_patients <= MAX_PATIENTS:
         raise StudyError(f"patients: {n_patients} is outside 1..{MAX_PATIENTS}")
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise StudyError(f"jobs: must be an integer >= 1, got {jobs!r}")
+    if scheduler is not None:
+        from tiva_hil.study_dask import ClusterError, check_scheduler_address
+
+        try:
+            check_scheduler_address(scheduler)
+        except ClusterError as exc:
+            raise StudyError(str(exc)) from None
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise StudyError(f"out: {out} exists and is not a folder")
@@ -728,7 +947,7 @@ def run_study(
     if todo:
         _warm_solvers(config, sorted({c for c, _ in todo}))
     run_start = time.perf_counter()
-    walls = _execute(config, todo, out, jobs, progress)
+    walls, runner = _execute(config, todo, out, jobs, progress, scheduler, dashboard)
     run_s = time.perf_counter() - run_start
 
     _write_folder_study(out, table_controllers, table_patients)
@@ -737,28 +956,24 @@ def run_study(
         for c in table_controllers
         if (n := sum(1 for i in range(table_patients) if not result_path(out, c, i).exists()))
     }
-    by_controller = {
-        c: [load_result(result_path(out, c, i)) for i in range(table_patients)]
-        for c in table_controllers
-        if c not in missing
-    }
-    if not by_controller:
+    complete = [c for c in table_controllers if c not in missing]
+    if not complete:
         raise StudyError(f"out: {out}: no controller has all its {table_patients} results")
-    table = markdown_table(
-        {controller_label(c): [r.metrics for r in rs] for c, rs in by_controller.items()}
-    )
     csv_path, table_path = out / "metrics.csv", out / "table.md"
-    write_csv(csv_path, [r for rs in by_controller.values() for r in rs])
+    summaries: dict[str, ControllerSummary] = {}
+    write_csv(csv_path, _results(out, complete, table_patients, summaries))
+    table = markdown_table({controller_label(c): s.metrics for c, s in summaries.items()})
     table_path.write_text(table)
-    figures = write_figures(out, by_controller)
+    figures = write_figures(out, summaries)
     wall_s = time.perf_counter() - start
     info = {
         "command_line": list(command_line) if command_line is not None else sys.argv,
-        "config": asdict(config),
+        "config": config.pinned(),
         "controllers": list(table_controllers),
         "patients": table_patients,
         "incomplete": missing,
         "jobs": jobs,
+        "runner": runner,
         "link": config.link,
         "controller_preset": config.controller_preset,
         "population_presets": {c: config.population_preset(c) for c in table_controllers},
@@ -780,7 +995,8 @@ def run_study(
     info_path = out / "study.json"
     # the earlier runs into this folder (a resumed study) keep their command lines and timings
     earlier = json.loads(info_path.read_text()).get("runs", []) if info_path.exists() else []
-    this_run = {k: info[k] for k in ("command_line", "jobs", "timings", "load_average_1_5_15_min")}
+    keys = ("command_line", "jobs", "runner", "timings", "load_average_1_5_15_min")
+    this_run = {k: info[k] for k in keys}
     this_run["controllers"] = list(controllers)
     info["runs"] = [*earlier, this_run]
     info_path.write_text(json.dumps(info, indent=2) + "\n")
@@ -790,7 +1006,7 @@ def run_study(
         skipped=skipped,
         wall_s=wall_s,
         paths=(csv_path, table_path, *figures, info_path),
-        controllers=tuple(by_controller),
+        controllers=tuple(summaries),
         incomplete=missing,
     )
 
@@ -853,9 +1069,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--jobs",
         type=_int_arg("jobs", 1, 256),
-        default=1,
+        default=None,
         metavar="N",
-        help="worker processes (default 1: in this process)",
+        help="worker processes of a local dask cluster on 127.0.0.1 (default 1: in this process)",
+    )
+    p.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="run on the workers of this dask scheduler (tcp://HOST:PORT) instead of --jobs",
+    )
+    p.add_argument(
+        "--dashboard",
+        action="store_true",
+        help="with --jobs N > 1: the local cluster's dashboard, on 127.0.0.1 (a free port)",
     )
     p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
     p.add_argument(
@@ -878,6 +1105,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _main(args: argparse.Namespace) -> int:
+    if args.scheduler is not None and args.jobs is not None:
+        print(
+            f"tiva-hil study: error: jobs: the workers are the scheduler's "
+            f"({args.scheduler}); --jobs {args.jobs} is for a local cluster, give one of them",
+            file=sys.stderr,
+        )
+        return 2
     try:
         config = StudyConfig(
             preset=args.preset, seed=args.seed, minutes=args.minutes, solver=args.solver
@@ -887,13 +1121,18 @@ def _main(args: argparse.Namespace) -> int:
             args.controllers,
             args.patients,
             args.out,
-            args.jobs,
+            args.jobs or 1,
             progress=not args.no_progress,
             command_line=sys.argv,
+            scheduler=args.scheduler,
+            dashboard=args.dashboard,
         )
     except StudyError as exc:
         print(f"tiva-hil study: error: {exc}", file=sys.stderr)
         return 2
+    except TivaHilError as exc:  # the cluster: unreachable, or a task lost too often
+        print(f"tiva-hil study: error: {exc}", file=sys.stderr)
+        return 3
     print(outcome.table, end="")
     for name, n in outcome.incomplete.items():
         print(

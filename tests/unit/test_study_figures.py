@@ -20,11 +20,12 @@ from matplotlib.figure import Figure
 
 from tiva_hil.metrics import induction_metrics
 from tiva_hil.study import (
+    ControllerSummary,
     PatientResult,
     bis_mean_std_figure,
     controller_colors,
+    save_figures,
     worst_undershoot_figure,
-    write_figures,
 )
 
 TS = 2.0
@@ -57,9 +58,36 @@ def by_controller() -> dict[str, list[PatientResult]]:
     }
 
 
+def summaries(by_controller: dict[str, list[PatientResult]]) -> dict[str, ControllerSummary]:
+    """What the study gathers of each controller's results, one result at a time."""
+    out = {}
+    for name, results in by_controller.items():
+        out[name] = ControllerSummary()
+        for r in results:
+            out[name].add(r)
+    return out
+
+
+def worst_of(by_controller: dict[str, list[PatientResult]]) -> dict[str, PatientResult]:
+    """Each controller's patient of the summary's largest undershoot."""
+    found = {}
+    for name, s in summaries(by_controller).items():
+        assert s.worst is not None
+        found[name] = next(r for r in by_controller[name] if r.index == s.worst[1])
+    return found
+
+
+def test_the_summary_is_the_population_mean_and_std(by_controller: dict) -> None:
+    s = summaries(by_controller)["nmpc"]
+    bis = np.stack([r.bis for r in by_controller["nmpc"]])
+    assert s.bis_mean is not None
+    assert np.allclose(s.bis_mean, bis.mean(axis=0)) and np.allclose(s.bis_std, bis.std(axis=0))
+    assert s.worst == (min(r.metrics.bis_nadir for r in by_controller["nmpc"]), 3)
+
+
 @pytest.fixture
 def mean_std(by_controller: dict) -> Iterator[Figure]:
-    fig = bis_mean_std_figure(by_controller)
+    fig = bis_mean_std_figure(summaries(by_controller))
     fig.canvas.draw()
     yield fig
     plt.close(fig)
@@ -67,7 +95,7 @@ def mean_std(by_controller: dict) -> Iterator[Figure]:
 
 @pytest.fixture
 def worst(by_controller: dict) -> Iterator[Figure]:
-    fig = worst_undershoot_figure(by_controller)
+    fig = worst_undershoot_figure(worst_of(by_controller))
     fig.canvas.draw()
     yield fig
     plt.close(fig)
@@ -119,7 +147,7 @@ def test_worst_undershoot_shares_one_y_scale_per_row(worst: Figure, by_controlle
 
 
 def test_write_figures_writes_both_pngs(tmp_path: Path, by_controller: dict) -> None:
-    paths = write_figures(tmp_path, by_controller)
+    paths = save_figures(tmp_path, summaries(by_controller), worst_of(by_controller))
     assert [p.name for p in paths] == ["bis_mean_std.png", "worst_undershoot.png"]
     for path in paths:
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
