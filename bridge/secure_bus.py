@@ -182,8 +182,9 @@ class SecureBus(can.BusABC):  # type: ignore[misc]
             self._on_wire(secured)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        msg = self._bus.recv(timeout)
-        if msg is None:
+        # the inner bus's own receive step and filters, without a second BusABC.recv loop
+        msg, filtered = self._bus._recv_internal(timeout)
+        if msg is None or not (filtered or self._bus._matches_filters(msg)):
             return None, False
         if self._on_wire is not None:
             self._on_wire(msg)
