@@ -148,7 +148,9 @@ def test_a_flood_is_counted_and_reported_at_a_bounded_rate(tmp_path: Path, hub: 
     assert 1 <= emcy <= wall_s + 1, (emcy, wall_s)  # one node, at most one per second
     log = (out / "emulator.log").read_text()
     assert log.count("refused a frame on") <= 4  # the first of each COB-ID and reason
-    assert "more refused frames" in log
+    # then a count at most once a second, and the total when the process ends
+    assert log.count("more refused frames") <= wall_s + 1
+    assert f"secure profile refused {refused} frames" in log
 
 
 def test_a_forged_controller_heartbeat_does_not_keep_the_pumps_going(
