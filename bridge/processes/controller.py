@@ -242,12 +242,17 @@ class ControllerProcess:
         )
 
     def tick(self, clock: SimClock) -> None:
-        """Tick ``clock.t_s`` is complete: step, send, acknowledge, record."""
+        """Tick ``clock.t_s`` is complete: step, record, send, acknowledge."""
         t_s = clock.t_s
         if self.core is None:
             self.core = self.boot(t_s)
         out = self.core.on_tick(self.clients.tick_inputs(t_s))
         lockstep = clock.mode is ClockMode.LOCKSTEP
+        # the tick's row is on disk before its frames leave: a tick the emulator saw
+        # acknowledged is a tick recorded, whenever this process is killed
+        self.recorder.write(out.step, out.events)
+        self.ticks += 1
+        self.last_t_s = t_s
         with self.link.endpoint.sending_together():  # one write to a hub for the tick's frames
             for command, node in out.nmt:  # the safety stop, before any PUMP_CMD
                 self.link.nmt(command, (node,))
@@ -257,6 +262,7 @@ class ControllerProcess:
             if lockstep and not out.rereads:
                 self.link.sim_ack(clock.t_ms)
         events = list(out.events)
+        reread_events: list[SupervisorEvent] = []
         if out.rereads:  # the safety monitor's re-reads, while the emulator serves SDO
             with self.link.receiving():
                 for node in out.rereads:
@@ -264,19 +270,19 @@ class ControllerProcess:
                         values = {n: self.link.sdo_read(node, *od) for n, od in SAFETY_OD.items()}
                     except SdoReadError as exc:  # e.g. a repeated SDO frame: tried next tick
                         logger.warning("t = %g s: safety re-read failed: %s", t_s, exc)
-                        events.append(
+                        reread_events.append(
                             SupervisorEvent(t_s, SupervisorEventKind.REREAD_FAILED, node, str(exc))
                         )
                         continue
                     self.core.config_read(t_s, node, values)
+            if reread_events:
+                self.recorder.write(None, reread_events)
+                events += reread_events
             if lockstep:
                 self.link.sim_ack(clock.t_ms)
         self.safety_events += [e for e in events if e.kind.value.startswith("safety-")]
-        self.recorder.write(out.step, events)
         if self.rerun is not None:
             self.rerun.log_controller_tick(out.step, events, diagnostics=out.diagnostics)
-        self.ticks += 1
-        self.last_t_s = t_s
 
     def run(self, signals: _Signals) -> Outcome:
         """Follow the clock until finished, a signal, a lost device or a failure."""
