@@ -215,6 +215,11 @@ class SessionConfig:
         if self.patient is not None and self.seed is not None:
             raise ValueError("patient, seed: give one of them, not both")
 
+    @property
+    def key_path(self) -> Path:
+        """The secure profile's key file: ``key_file``, else the session's own."""
+        return self.key_file or self.out / SESSION_KEY_FILE
+
     def patient_args(self) -> list[str]:
         if self.seed is not None:
             return ["--seed", str(self.seed), "--index", str(self.index)]
@@ -673,17 +678,16 @@ def run_session(config: SessionConfig, argv: Sequence[str] | None = None) -> Ses
                     "and cannot join the session's processes; use no interface (the embedded "
                     "hub), 'remote' with a hub, or 'socketcan'"
                 )
+            secure = config.can_profile == SECURE
             if choice.interface == "socketcan":
-                problem = socketcan_problem(choice.channel, fd=config.can_profile == SECURE)
+                problem = socketcan_problem(choice.channel, fd=secure)
                 if problem is not None:
                     raise RuntimeError(
                         f"interface 'socketcan', channel {choice.channel!r} ({choice.reason}): "
                         f"{problem}"
                     )
-            secure = config.can_profile == SECURE
-            key_path = config.key_file or out / SESSION_KEY_FILE
             if secure and config.key_file is None:
-                create_key_file(key_path)  # one key per session, 0600
+                create_key_file(config.key_path)  # one key per session, 0600
             if choice.embedded_hub:
                 hub = stack.enter_context(HubProcess(port=0, log_path=out / "hub.log"))
                 bus_log = open_bus("remote", hub.url)
@@ -698,7 +702,7 @@ def run_session(config: SessionConfig, argv: Sequence[str] | None = None) -> Ses
                 wire = can.Logger(str(out / BUS_WIRE_LOG))
                 stack.callback(wire.stop)
                 bus_log = recorder_bus = SecureBus(
-                    bus_log, read_key_file(key_path), "session", on_wire=wire
+                    bus_log, read_key_file(config.key_path), "session", on_wire=wire
                 )
                 stack.callback(bus_log.shutdown)
             writer = can.Logger(str(out / BUS_LOG))
@@ -724,7 +728,7 @@ def run_session(config: SessionConfig, argv: Sequence[str] | None = None) -> Ses
             bus_args, env = _child_bus(choice, hub)
             bus_args += ["--can-profile", config.can_profile]
             if secure:
-                bus_args += ["--key-file", str(key_path)]
+                bus_args += ["--key-file", str(config.key_path)]
             try:
                 if config.via == "serial":
                     emulator = _start_serial_devices(config, bus_args, env, gateways, interrupt)
@@ -782,7 +786,7 @@ def run_session(config: SessionConfig, argv: Sequence[str] | None = None) -> Ses
     if recorder_bus is not None:
         security = {
             **recorder_bus.report(),
-            "key_file": str(config.key_file or out / SESSION_KEY_FILE),
+            "key_file": str(config.key_path),
             "wire_log": BUS_WIRE_LOG,
         }
     result = dataclasses.replace(result, verdict=verdict, injected=injected, security=security)
