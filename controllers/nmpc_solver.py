@@ -17,12 +17,16 @@ parameter matrices; one compiled solver serves every patient and every MMPC mode
 
 Two methods:
 
-- ``"sqp"`` (the fast one): CasADi ``sqpmethod`` with the DAQP QP solver and a Hessian made of
-  the Gauss-Newton term of the tracking cost, 2 J_r' J_r, plus the exact Hessian of the quartic
-  input term (both positive semi-definite). Its functions are generated as C, compiled once per
-  structure with the system C compiler and cached on disk (``~/.cache/tiva-hil/casadi``); a
-  process that finds the cached library loads it instead of compiling. Without a compiler it
-  falls back to CasADi's virtual machine and warns.
+- ``"sqp"`` (the fast one): a Gauss-Newton SQP written for this problem (``nmpc_sqp.c``): the
+  Hessian is the Gauss-Newton term of the tracking cost, 2 J_r' J_r, plus the exact Hessian of
+  the quartic input term (both positive semi-definite) and a small Levenberg term; each QP,
+  with bounds only, is solved exactly by a primal active-set method; an Armijo line search on
+  J. CasADi generates C for the cost, its gradient, the Gauss-Newton weights and the impulse
+  responses; they and the method are compiled into one library per structure with the system
+  C compiler and cached on disk (``~/.cache/tiva-hil/casadi``); a process that finds the cached
+  library loads it instead of compiling, and calls it through ctypes on fixed arrays. Without
+  a compiler it falls back to CasADi's ``sqpmethod`` with DAQP, on CasADi's virtual machine,
+  with the same Hessian (symbolic), and warns.
 - ``"ipopt"`` (the reference): IPOPT with the exact Hessian at tolerance 1e-10.
 
 Convergence is our judgement, not the solver's flag: the returned input is converged when the
@@ -35,14 +39,16 @@ A zero warm start where the drug has virtually no effect (start of induction) is
 a fixed fraction of u_max: there the Bouillon surface is flat, so U = 0 is a stationary point
 of the cost (a maximum) that a descent method would not leave.
 
-Measured with ``bench/bench_nmpc_solver.py`` (closed loop, 300 warm-started solves): about
-0.45 ms median per solve on this 2-core machine, 20 to 40 times faster than IPOPT, agreeing
-with it to 1e-7.
+The compiled method replaced CasADi's ``sqpmethod`` with DAQP on the compiled functions, with
+the same Hessian and stopping rule: it solves the same problems in as many iterations or fewer,
+about 2.5x faster (``bench/bench_speed.py``), the closed loops' BIS the same to 1e-9.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import functools
 import hashlib
 import math
 import os
@@ -52,7 +58,7 @@ import tempfile
 import threading
 import time
 import warnings
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import astuple, dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -190,6 +196,8 @@ class _Symbolic:
     p: ca.SX  # parameters, in the order of _pack_parameters
     cost: ca.SX
     bis: ca.SX  # BIS(x_1..x_N)
+    impulse: ca.SX  # g_p[0..N-1] then g_r[0..N-1], functions of p alone
+    weight: ca.SX  # 2 BIS'(I_k)^2, k = 1..N
     hessian: ca.SX  # Gauss-Newton tracking term + exact input term (+ regularisation)
 
 
@@ -252,8 +260,10 @@ def _symbolic(structure: NmpcStructure, with_hessian: bool = True) -> _Symbolic:
     weight = [2.0 * slope[k] ** 2 for k in range(n)]
     nw = N_DRUGS * n
     hessian = ca.SX.zeros(nw, nw)
+    impulses = ca.vertcat(*impulse[0], *impulse[1])
+    weights = ca.vertcat(*weight)
     if not with_hessian:
-        return _Symbolic(w, p, cost, bis, hessian)
+        return _Symbolic(w, p, cost, bis, impulses, weights, hessian)
     scaled = [
         [[weight[k] * impulse[a][k - i] for k in range(i, n)] for i in range(n)]
         for a in range(N_DRUGS)
@@ -278,14 +288,20 @@ def _symbolic(structure: NmpcStructure, with_hessian: bool = True) -> _Symbolic:
                 if a == b:
                     extra += 4.0 * q[k] * r_weight[a] + HESSIAN_REGULARISATION
                 hessian[N_DRUGS * k + a, N_DRUGS * k + b] += extra
-    return _Symbolic(w, p, cost, bis, hessian)
+    return _Symbolic(w, p, cost, bis, impulses, weights, hessian)
 
 
-def _functions(sym: _Symbolic, u_max: tuple[float, float]) -> dict[str, ca.Function]:
-    """The SQP's oracle functions and the evaluation function, as CasADi SX functions.
+def _functions(sym: _Symbolic, u_max: tuple[float, float], native: bool) -> dict[str, ca.Function]:
+    """The solver's oracle functions and the evaluation function, as CasADi SX functions.
 
-    ``nmpc_eval`` takes the solver's raw x, clips it to the bounds and returns one vector
-    (cheaper to fetch from Python than several): [cost, KKT residual, U (2N), gradient (2N),
+    ``native``: those of the compiled method (``nmpc_sqp.c``): ``nmpc_fgw`` (cost, gradient and
+    the Gauss-Newton weights), ``nmpc_f`` (cost) and ``nmpc_impulse`` (the scaled effect-site
+    impulse responses, of the parameters alone), from which it assembles the Hessian itself.
+    Otherwise those of CasADi's ``sqpmethod`` (the uncompiled fallback): ``nmpc_fg``,
+    ``nmpc_jac_fg`` and ``nmpc_hess_lag`` (the symbolic Hessian, ``sym`` built with it).
+
+    ``nmpc_eval`` (both) takes the solver's raw x, clips it to the bounds and returns one vector
+    (cheaper to fetch than several): [cost, KKT residual, U (2N), gradient (2N),
     BIS(x_1..x_N)] at the clipped U. The KKT residual is only meaningful when the whole vector
     is finite (C's fmin/fmax drop NaNs), which the caller checks.
     """
@@ -297,6 +313,16 @@ def _functions(sym: _Symbolic, u_max: tuple[float, float]) -> dict[str, ca.Funct
     u = ca.fmin(ca.fmax(w, 0.0), upper)
     cost_u, grad_u, bis_u = at_solution(u, p)
     kkt = ca.mmax(ca.fabs(u - ca.fmin(ca.fmax(u - grad_u, 0.0), upper)))
+    evaluation = ca.Function(
+        "nmpc_eval", [w, p], [ca.vertcat(cost_u, kkt, u, grad_u, bis_u)], ["x", "p"], ["out"]
+    )
+    if native:
+        return {
+            "nmpc_fgw": ca.Function("nmpc_fgw", [w, p], [sym.cost, grad, sym.weight]),
+            "nmpc_f": ca.Function("nmpc_f", [w, p], [sym.cost]),
+            "nmpc_impulse": ca.Function("nmpc_impulse", [p], [sym.impulse]),
+            "nmpc_eval": evaluation,
+        }
     lam_f = ca.SX.sym("lam_f")
     lam_g = ca.SX.sym("lam_g", 0, 1)
     empty = ca.SX(0, 1)
@@ -316,19 +342,17 @@ def _functions(sym: _Symbolic, u_max: tuple[float, float]) -> dict[str, ca.Funct
             ["x", "p", "lam_f", "lam_g"],
             ["hess_gamma_x_x"],
         ),
-        "nmpc_eval": ca.Function(
-            "nmpc_eval",
-            [w, p],
-            [ca.vertcat(cost_u, kkt, u, grad_u, bis_u)],
-            ["x", "p"],
-            ["out"],
-        ),
+        "nmpc_eval": evaluation,
     }
 
 
 # ---------------------------------------------------------------------------------------------
 # Compilation and the on-disk cache
 # ---------------------------------------------------------------------------------------------
+
+
+#: The compiled method, built into each library with the generated functions.
+_METHOD_C = Path(__file__).with_name("nmpc_sqp.c")
 
 
 def default_cache_dir() -> Path:
@@ -343,6 +367,7 @@ def _cache_key(structure: NmpcStructure) -> str:
     digest.update(repr(astuple(structure)).encode())
     digest.update(ca.CasadiMeta.version().encode())
     digest.update(Path(__file__).read_bytes())
+    digest.update(_METHOD_C.read_bytes())
     return digest.hexdigest()[:20]
 
 
@@ -356,30 +381,26 @@ def _exclusive(lock_path: Path) -> Iterator[None]:
         yield
 
 
-def _compile(functions: dict[str, ca.Function], library: Path, compiler: str) -> None:
-    """Generate C for the functions and compile them into ``library`` (atomic replace)."""
+def _compile(functions: dict[str, ca.Function], horizon: int, library: Path, compiler: str) -> None:
+    """Generate C for the functions and compile them with the method (``nmpc_sqp.c``) into
+    ``library`` (atomic replace)."""
     library.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=library.parent) as tmp:
+    with tempfile.TemporaryDirectory(dir=library.parent) as tmp_name:
+        tmp = Path(tmp_name)
         generator = ca.CodeGenerator("nmpc.c", {"with_header": False})
         for function in functions.values():
             generator.add(function)
-        generator.generate(tmp + os.sep)
-        tmp_library = Path(tmp) / library.name
-        subprocess.run(
-            [
-                compiler,
-                "-O1",  # as fast as -O2 here (measured), and compiles in half the time
-                "-fPIC",
-                "-shared",
-                "-o",
-                str(tmp_library),
-                str(Path(tmp) / "nmpc.c"),
-                "-lm",
-            ],
-            check=True,
-            capture_output=True,
-            text=True,
-        )
+        generator.generate(tmp_name + os.sep)
+        tmp_library = tmp / library.name
+
+        def run(*args: str) -> None:
+            subprocess.run([compiler, *args], check=True, capture_output=True, text=True)
+
+        # the generated straight-line code: -O1 is as fast as -O2 (measured) and compiles in
+        # half the time; the method's loops gain from -O2
+        run("-O1", "-fPIC", "-c", "-o", str(tmp / "nmpc.o"), str(tmp / "nmpc.c"))
+        run("-O3", "-fPIC", "-c", f"-DTIVA_N={horizon}", "-o", str(tmp / "sqp.o"), str(_METHOD_C))
+        run("-shared", "-o", str(tmp_library), str(tmp / "nmpc.o"), str(tmp / "sqp.o"), "-lm")
         os.replace(tmp_library, library)
 
 
@@ -415,6 +436,47 @@ class _InPlace:
         return dict(self._buffer.stats())
 
 
+#: Status texts of the compiled method's return codes (``nmpc_sqp.c``).
+_NATIVE_STATUS = {
+    0: "converged",
+    1: "iteration limit",
+    2: "line search failed",
+    3: "not finite",
+    4: "Hessian not positive definite",
+    5: "workspace too small",
+}
+
+
+class _Native:
+    """The compiled method (``nmpc_sqp.c``) and ``nmpc_eval`` of one library, through ctypes.
+
+    Every call takes the addresses of the solver's fixed numpy arrays, bound once: no
+    conversion of arguments or results per call.
+    """
+
+    def __init__(self, library: Path, horizon: int) -> None:
+        lib = ctypes.CDLL(str(library))
+        pointer, real = ctypes.c_void_p, ctypes.c_double
+        lib.tiva_nmpc_horizon.restype = ctypes.c_longlong
+        lib.tiva_nmpc_work_size.restype = ctypes.c_longlong
+        built_for = int(lib.tiva_nmpc_horizon())
+        if built_for != horizon:
+            raise RuntimeError(f"built for horizon {built_for}, not {horizon}")
+        lib.tiva_nmpc_solve.restype = ctypes.c_int
+        lib.tiva_nmpc_solve.argtypes = [pointer] * 5 + [real, real, ctypes.c_int]
+        lib.tiva_nmpc_solve.argtypes += [pointer] * 3 + [ctypes.c_longlong]
+        lib.tiva_nmpc_eval.restype = ctypes.c_int
+        lib.tiva_nmpc_eval.argtypes = [pointer] * 4
+        lib.tiva_nmpc_hessian.restype = ctypes.c_int
+        lib.tiva_nmpc_hessian.argtypes = [pointer] * 3 + [real] + [pointer] * 2
+        self.lib = lib
+        self.work = np.zeros(int(lib.tiva_nmpc_work_size()))
+
+
+def _address(arr: FloatArray) -> int:
+    return int(arr.ctypes.data)
+
+
 class NmpcSolver:
     """A compiled NMPC solver for one :class:`NmpcStructure`, serving any patient and model.
 
@@ -423,13 +485,16 @@ class NmpcSolver:
     structure : NmpcStructure
         Horizon, weights and bounds.
     method : {"sqp", "ipopt"}
-        ``"sqp"``: compiled Gauss-Newton SQP with DAQP (fast). ``"ipopt"``: IPOPT with the
+        ``"sqp"``: the compiled Gauss-Newton projected-Newton method (fast; CasADi's
+        ``sqpmethod`` with DAQP where nothing can be compiled). ``"ipopt"``: IPOPT with the
         exact Hessian at tolerance 1e-10 (the reference).
     cache_dir : Path, optional
         Where compiled libraries are kept (default :func:`default_cache_dir`).
     solver_options : mapping, optional
-        CasADi ``nlpsol`` options merged over the defaults, e.g. ``{"max_iter": 1}`` for the
-        SQP or ``{"ipopt": {...}}`` for IPOPT (tests and tuning; the defaults are the product).
+        For ``"sqp"``: ``max_iter`` (default 100) and ``tol``, the KKT residual at which it
+        stops (default ``KKT_TOLERANCE / 10``). For ``"ipopt"``: CasADi ``nlpsol`` options
+        merged over the defaults, e.g. ``{"ipopt": {...}}``. (Tests and tuning; the defaults
+        are the product.)
 
     Attributes
     ----------
@@ -459,23 +524,62 @@ class NmpcSolver:
         self.library_path: Path | None = None
         self.compiled_here = False
         n = structure.horizon
-        self._lbx = np.zeros(N_DRUGS * n)
+        nw = N_DRUGS * n
+        self._lbx = np.zeros(nw)
         self._ubx = np.tile(np.asarray(structure.u_max), n)
+        # the method's inputs x0, p, lbx, ubx and its output x; the evaluation's input x, p
+        # and its one output. Both read the same parameter array.
+        self._w0 = np.zeros(nw)
+        self._p = np.zeros(_N_PARAMETERS)
+        self._x = np.zeros(nw)
+        self._out = np.zeros(2 + 2 * nw + n)
+        self._lock = threading.Lock()
+        #: the PK arrays whose values are in self._p (see _pack)
+        self._packed_model: tuple[Any, ...] | None = None
+        self._native: _Native | None = None
+        self._evaluate: Callable[[], object]
         if method == "sqp":
-            functions = self._load_or_compile(structure, cache_dir)
-            evaluation = functions["nmpc_eval"]
+            options = {"max_iter": _SQP_MAX_ITER, "tol": KKT_TOLERANCE / 10.0}
+            unknown = sorted(set(solver_options or {}) - set(options))
+            if unknown:
+                raise ValueError(
+                    f"solver_options: {unknown} are not options of the 'sqp' method, "
+                    f"expected some of {sorted(options)}"
+                )
+            options.update(solver_options or {})
+            loaded = self._load_or_compile(structure, cache_dir)
+            if isinstance(loaded, _Native):
+                self._native = loaded
+                self._r_weight = np.asarray(structure.r_weight, dtype=float)
+                self._info = np.zeros(2)
+                work = loaded.work
+                self._native_solve = functools.partial(
+                    loaded.lib.tiva_nmpc_solve,
+                    *map(_address, (self._w0, self._p, self._lbx, self._ubx, self._r_weight)),
+                    HESSIAN_REGULARISATION,
+                    float(options["tol"]),
+                    int(options["max_iter"]),
+                    *map(_address, (self._x, self._info, work)),
+                    work.size,
+                )
+                self._evaluate = functools.partial(
+                    loaded.lib.tiva_nmpc_eval, *map(_address, (self._x, self._p, self._out, work))
+                )
+                self._warm_up()
+                return
+            evaluation = loaded["nmpc_eval"]
             solver = ca.nlpsol(
                 "nmpc_sqp",
                 "sqpmethod",
-                functions["nmpc_fg"],
+                loaded["nmpc_fg"],
                 {
-                    "jac_fg": functions["nmpc_jac_fg"],
-                    "hess_lag": functions["nmpc_hess_lag"],
+                    "jac_fg": loaded["nmpc_jac_fg"],
+                    "hess_lag": loaded["nmpc_hess_lag"],
                     "qpsol": "daqp",
                     "qpsol_options": {"error_on_fail": False},
-                    "max_iter": _SQP_MAX_ITER,
-                    "tol_du": KKT_TOLERANCE / 10.0,
-                    "tol_pr": KKT_TOLERANCE / 10.0,
+                    "max_iter": int(options["max_iter"]),
+                    "tol_du": float(options["tol"]),
+                    "tol_pr": float(options["tol"]),
                     "print_header": False,
                     "print_iteration": False,
                     "print_status": False,
@@ -486,12 +590,11 @@ class NmpcSolver:
                     "calc_lam_x": False,
                     "calc_f": False,
                     "calc_g": False,
-                    **(solver_options or {}),
                 },
             )
         else:
             sym = _symbolic(structure, with_hessian=False)
-            evaluation = _functions(sym, structure.u_max)["nmpc_eval"]
+            evaluation = _functions(sym, structure.u_max, native=True)["nmpc_eval"]
             solver = ca.nlpsol(
                 "nmpc_ipopt",
                 "ipopt",
@@ -513,24 +616,14 @@ class NmpcSolver:
                     **(solver_options or {}),
                 },
             )
-        nw = N_DRUGS * n
-        # nlpsol: inputs x0, p, lbx, ubx, output x; evaluation: inputs x, p, one output. Both
-        # read the same parameter array.
-        self._w0 = np.zeros(nw)
-        self._p = np.zeros(_N_PARAMETERS)
-        self._x = np.zeros(nw)
-        self._out = np.zeros(2 + 2 * nw + n)
         self._solver_call = _InPlace(solver, [self._w0, self._p, self._lbx, self._ubx], [self._x])
-        self._eval_call = _InPlace(evaluation, [self._x, self._p], [self._out])
-        self._lock = threading.Lock()
-        #: the PK arrays whose values are in self._p (see _pack)
-        self._packed_model: tuple[Any, ...] | None = None
+        self._evaluate = _InPlace(evaluation, [self._x, self._p], [self._out])
         if method == "sqp":
             self._warm_up()
 
     def _warm_up(self) -> None:
         """One solve of a made-up problem, so that the first real solve does not pay for
-        loading the library's code and the QP solver's first allocations (~3 ms)."""
+        loading the library's code and the solver's first allocations (~3 ms)."""
         n = self.structure.horizon
         a = np.diag([0.99, 0.99, 0.99, 0.98])
         a[3, 0] = 0.02
@@ -548,53 +641,54 @@ class NmpcSolver:
 
     def _load_or_compile(
         self, structure: NmpcStructure, cache_dir: Path | None
-    ) -> dict[str, ca.Function]:
+    ) -> _Native | dict[str, ca.Function]:
+        """The compiled method of the cached library (compiled first if absent or unloadable),
+        or, where nothing can be compiled, the uncompiled functions of ``sqpmethod``."""
         library = (cache_dir or default_cache_dir()) / f"nmpc_{_cache_key(structure)}.so"
         broken = False
         if library.exists():
             try:
                 return self._load(library)
-            except RuntimeError as exc:  # e.g. a library built elsewhere: build it again
+            except (OSError, RuntimeError) as exc:  # e.g. a library built elsewhere: again
                 broken = True
                 warnings.warn(
                     f"nmpc solver: cannot load {library} ({exc}); compiling it again",
                     RuntimeWarning,
                     stacklevel=3,
                 )
-        functions = _functions(_symbolic(structure), structure.u_max)
         compiler = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
         if compiler is None:
             warnings.warn(
-                "nmpc solver: no C compiler (gcc/cc) found; using CasADi's uncompiled "
-                "functions, several times slower",
+                "nmpc solver: no C compiler (gcc/cc) found; using CasADi's sqpmethod on "
+                "uncompiled functions, several times slower",
                 RuntimeWarning,
                 stacklevel=3,
             )
-            return functions
+            return _functions(_symbolic(structure), structure.u_max, native=False)
         try:
             # Processes starting together (a parallel study) compile once: the others wait
             # here, then find the library.
             with _exclusive(library.with_suffix(".lock")):
                 if library.exists() and not broken:
                     return self._load(library)
-                _compile(functions, library, compiler)
+                native = _functions(_symbolic(structure, with_hessian=False), structure.u_max, True)
+                _compile(native, structure.horizon, library, compiler)
         except (OSError, subprocess.CalledProcessError) as exc:
             detail = getattr(exc, "stderr", "") or str(exc)
             warnings.warn(
                 f"nmpc solver: compiling {library} with {compiler} failed ({detail}); "
-                "using CasADi's uncompiled functions, several times slower",
+                "using CasADi's sqpmethod on uncompiled functions, several times slower",
                 RuntimeWarning,
                 stacklevel=3,
             )
-            return functions
+            return _functions(_symbolic(structure), structure.u_max, native=False)
         self.compiled_here = True
         return self._load(library)
 
-    def _load(self, library: Path) -> dict[str, ca.Function]:
-        names = ("nmpc_fg", "nmpc_jac_fg", "nmpc_hess_lag", "nmpc_eval")
-        functions = {name: ca.external(name, str(library)) for name in names}
+    def _load(self, library: Path) -> _Native:
+        native = _Native(library, self.structure.horizon)
         self.library_path = library
-        return functions
+        return native
 
     # -----------------------------------------------------------------------------------------
 
@@ -687,17 +781,26 @@ class NmpcSolver:
             if self._w0.max() == 0.0:
                 # The free response (U = 0) is what the evaluation of x = 0 predicts.
                 self._x.fill(0.0)
-                self._eval_call()
+                self._evaluate()
                 free_bis_min = self._out[2 + 2 * nw :].min()
                 no_effect = NOMINAL_PD.e0 - _NO_EFFECT_BIS
                 if free_bis_min > no_effect and float(self._p[_Y_REF_INDEX]) < no_effect:
                     np.multiply(self._ubx, _NO_DRUG_START_FRACTION, out=self._w0)
-            t0 = time.perf_counter()
-            self._solver_call()
-            solve_time_s = time.perf_counter() - t0
-            stats = self._solver_call.stats()
+            if self._native is not None:
+                t0 = time.perf_counter()
+                code = self._native_solve()
+                solve_time_s = time.perf_counter() - t0
+                status = _NATIVE_STATUS.get(code, f"code {code}")
+                iterations = int(self._info[0])
+            else:
+                t0 = time.perf_counter()
+                self._solver_call()
+                solve_time_s = time.perf_counter() - t0
+                stats = self._solver_call.stats()
+                status = str(stats.get("return_status", "unknown"))
+                iterations = int(stats.get("iter_count", -1))
             raw_finite = all_finite(self._x)
-            self._eval_call()
+            self._evaluate()
             out = self._out.copy()
         # out = [cost, kkt, U (nw), gradient (nw), BIS (n)], at U = clip(x, 0, u_max)
         finite = raw_finite and all_finite(out)
@@ -705,10 +808,10 @@ class NmpcSolver:
         return SolveResult(
             u=out[2 : 2 + nw].reshape(n, N_DRUGS),
             predicted_bis=out[2 + 2 * nw :],
-            status=str(stats.get("return_status", "unknown")),
+            status=status,
             converged=finite and kkt <= KKT_TOLERANCE,
             kkt_residual=kkt,
-            iterations=int(stats.get("iter_count", -1)),
+            iterations=iterations,
             solve_time_s=solve_time_s,
             cost=float(out[0]),
         )

@@ -380,12 +380,10 @@ def test_accurate_solve_is_converged_although_the_solver_reports_failure(
     sqp: NmpcSolver, ipopt: NmpcSolver
 ) -> None:
     ref = solve(ipopt, WOMAN, NOMINAL_THETA, MID_INDUCTION, 50.0, np.ones((N, 2)))
-    # Tolerances nobody can meet: sqpmethod must stop on its iteration or step-size limit.
-    impossible = NmpcSolver(
-        STRUCTURE, solver_options={"tol_du": 1e-30, "tol_pr": 1e-30, "max_iter": 3}
-    )
+    # A tolerance nobody can meet: the method must stop on its iteration or line-search limit.
+    impossible = NmpcSolver(STRUCTURE, solver_options={"tol": 0.0, "max_iter": 3})
     res = solve(impossible, WOMAN, NOMINAL_THETA, MID_INDUCTION, 50.0, ref.u)
-    assert res.status != "Solve_Succeeded"
+    assert res.status in ("iteration limit", "line search failed")
     assert res.converged, res.kkt_residual
     np.testing.assert_allclose(res.u, ref.u, rtol=0, atol=1e-6)
 
@@ -498,6 +496,38 @@ def test_structure_is_validated() -> None:
         NmpcStructure(u_max=(6.67, math.nan))
     with pytest.raises(ValueError, match="method"):
         NmpcSolver(SMALL, method="bfgs")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"\['tol_du'\] are not options of the 'sqp' method"):
+        NmpcSolver(SMALL, solver_options={"tol_du": 1e-8})
+
+
+@pytest.mark.parametrize("structure", [STRUCTURE, MMPC_STRUCTURE, SATURATING], ids=str)
+def test_the_compiled_hessian_is_the_symbolic_one(structure: NmpcStructure) -> None:
+    """The method assembles the Hessian in C from the impulse responses and weights; it must
+    be the symbolic Gauss-Newton + input-term Hessian that sqpmethod is given."""
+    import ctypes
+
+    solver = NmpcSolver(structure)
+    assert solver._native is not None
+    sym = nmpc_solver._symbolic(structure)
+    symbolic = nmpc_solver.ca.Function("h", [sym.w, sym.p], [sym.hessian])
+    rng = np.random.default_rng(7)
+    n = structure.horizon
+    for theta, x0 in ((NOMINAL_THETA, MID_INDUCTION), ((5.3, 41.0, 0.8), OVERDOSED)):
+        solver._pack((*WOMAN.matrices().values(), theta, x0, 50.0))
+        for _ in range(3):
+            u = rng.uniform(0.0, 1.0, (n, 2)) * np.asarray(structure.u_max)
+            u = u.reshape(-1).copy()
+            h = np.zeros((2 * n, 2 * n))
+            weights = np.asarray(structure.r_weight, dtype=float)
+            work = solver._native.work
+            solver._native.lib.tiva_nmpc_hessian(
+                *(ctypes.c_void_p(a.ctypes.data) for a in (u, solver._p, weights)),
+                nmpc_solver.HESSIAN_REGULARISATION,
+                *(ctypes.c_void_p(a.ctypes.data) for a in (h, work)),
+            )
+            expected = np.asarray(symbolic(u, solver._p))
+            np.testing.assert_allclose(h, expected, rtol=1e-12, atol=1e-12 * np.abs(expected).max())
+            assert np.array_equal(h, h.T)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -573,4 +603,6 @@ def test_without_a_compiler_it_warns_and_still_solves(tmp_path, monkeypatch) -> 
         warnings.simplefilter("error")
         a, b = solve(compiled, *args), solve(fallback, *args)
     assert a.converged and b.converged
-    np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-9)
+    # two methods (the compiled one, sqpmethod with DAQP), each stopped at a KKT residual of
+    # 1e-7: the same minimiser to within that
+    np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-7)
