@@ -777,7 +777,10 @@ class NmpcSolver:
         values = (ad_propofol, bd_propofol, ad_remifentanil, bd_remifentanil, theta, x0, y_ref)
         with self._lock:
             self._pack(values)
-            np.clip(warm.reshape(-1), self._lbx, self._ubx, out=self._w0)
+            # np.clip's floats at a fraction of its cost
+            np.minimum(
+                np.maximum(warm.reshape(-1), self._lbx, out=self._w0), self._ubx, out=self._w0
+            )
             if self._w0.max() == 0.0:
                 # The free response (U = 0) is what the evaluation of x = 0 predicts.
                 self._x.fill(0.0)

@@ -369,8 +369,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--solver",
         choices=("sqp", "ipopt"),
         default="sqp",
-        help="NLP solver of the NMPC and MMPC: sqp (CasADi sqpmethod with DAQP, compiled; "
-        "default) or ipopt (interpreted, about 10x slower)",
+        help="NLP solver of the NMPC and MMPC: sqp (a Gauss-Newton SQP compiled with the "
+        "CasADi-generated problem; default) or ipopt (the reference, about 20x slower)",
     )
     who = parser.add_mutually_exclusive_group()
     who.add_argument(
