@@ -12,7 +12,11 @@
  *     Hessian of the quartic input term and a small Levenberg term: positive definite). The QP
  *     is solved exactly by a primal active-set method on the bounds (Nocedal and Wright,
  *     Numerical Optimization, 2nd ed., section 16.5), started from the bounds U sits on that
- *     the gradient pushes against, one Cholesky factorisation of the free block per change;
+ *     the gradient pushes against, one Cholesky factorisation of the free block per change of
+ *     the working set; a change may add every bound the free minimiser crosses (when that
+ *     lowers the model more than the step to the first one) and, in the first rounds,
+ *     release every bound whose multiplier pulls away (the model decreases at every change;
+ *     the rounds after release one bound at a time, as the method does);
  *   - Armijo backtracking on J along d (the model's decrease g'd < 0), with a tolerance of
  *     the rounding of J so that the last steps, whose decrease is below it, are taken.
  * Every evaluation of the cost is the generated code's; the Hessian is assembled here from the
@@ -48,6 +52,8 @@ int nmpc_eval_work(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw, ca
 #define ROUNDING 1e-13
 /* Most changes of the QP's working set, per input. */
 #define QP_CHANGES_PER_INPUT 4
+/* Rounds of the QP in which every bound that pulls away is released at once. */
+#define MULTI_RELEASE_ROUNDS 8
 
 /* Status codes, as tiva_nmpc_solve returns them (nmpc_solver.py names them). */
 #define ST_CONVERGED 0
@@ -213,9 +219,23 @@ static void cholesky_solve(const double* l, int n, double* b) {
 /* The box QP: minimise g'd + d'Hd/2 over lo <= d <= hi (lo <= 0 <= hi), from d = 0. at[i]:
  * -1 or +1 if i starts in the working set at its lower or upper bound (where that bound is 0),
  * 0 if free; on return the final working set. Returns 0, or ST_NOT_POSITIVE, ST_QP_LIMIT. */
+/* The QP's model g'd + d'Hd/2. */
+static double model_value(const double* h, const double* g, const double* d) {
+  double value = 0.0;
+  for (int i = 0; i < TIVA_NW; ++i) {
+    const double* hrow = h + i * TIVA_NW;
+    double hd = 0.0;
+    for (int j = 0; j < TIVA_NW; ++j) hd += hrow[j] * d[j];
+    value += d[i] * (g[i] + 0.5 * hd);
+  }
+  return value;
+}
+
 static int box_qp(const double* h, const double* g, const double* lo, const double* hi,
                   double* d, int* at, double* hff, double* target) {
   int free_set[TIVA_NW];
+  double clipped[TIVA_NW];
+  int pulling[TIVA_NW];
   for (int i = 0; i < TIVA_NW; ++i) d[i] = 0.0;
   for (int change = 0; change <= QP_CHANGES_PER_INPUT * TIVA_NW; ++change) {
     int nf = 0;
@@ -249,17 +269,35 @@ static int box_qp(const double* h, const double* g, const double* lo, const doub
         if (room < step) step = room, blocking = i, blocking_side = 1;
       }
     }
-    for (int a = 0; a < nf; ++a) {
-      const int i = free_set[a];
-      d[i] += step * (target[a] - d[i]);
-    }
     if (blocking >= 0) {
+      /* Two feasible candidates: the step to the first bound met, that bound added to the
+       * working set (the method's own), or the minimiser clipped to the bounds, every bound
+       * it crosses added at once. The lower model value wins: from a poor start (a model
+       * never used before) the second finds the active set in a few factorisations instead
+       * of one per bound, and the model still decreases at every change. */
+      for (int i = 0; i < TIVA_NW; ++i) clipped[i] = d[i];
+      for (int a = 0; a < nf; ++a) {
+        const int i = free_set[a];
+        clipped[i] = clip(target[a], lo[i], hi[i]);
+        d[i] += step * (target[a] - d[i]);
+      }
       d[blocking] = blocking_side < 0 ? lo[blocking] : hi[blocking];
-      at[blocking] = blocking_side;
+      if (model_value(h, g, clipped) < model_value(h, g, d)) {
+        for (int a = 0; a < nf; ++a) {
+          const int i = free_set[a];
+          d[i] = clipped[i];
+          if (target[a] < lo[i]) at[i] = -1;
+          else if (target[a] > hi[i]) at[i] = 1;
+        }
+      } else {
+        at[blocking] = blocking_side;
+      }
       continue;
     }
+    for (int a = 0; a < nf; ++a) d[free_set[a]] = target[a];
     /* at the minimiser over the free inputs: the working set's multipliers, g + H d, must
-     * push against their bounds; release the one that pulls away most */
+     * push against their bounds; release the one that pulls away most (in the first rounds,
+     * every one that pulls away) */
     int release = -1;
     double worst = 0.0;
     for (int i = 0; i < TIVA_NW; ++i) {
@@ -268,10 +306,16 @@ static int box_qp(const double* h, const double* g, const double* lo, const doub
       double s = g[i];
       for (int j = 0; j < TIVA_NW; ++j) s += hrow[j] * d[j];
       const double pull = at[i] < 0 ? -s : s; /* > 0: wants to leave the bound */
+      pulling[i] = pull > 0.0;
       if (pull > worst) worst = pull, release = i;
     }
     if (release < 0) return 0;
-    at[release] = 0;
+    if (change < MULTI_RELEASE_ROUNDS) {
+      for (int i = 0; i < TIVA_NW; ++i)
+        if (at[i] && pulling[i]) at[i] = 0;
+    } else {
+      at[release] = 0;
+    }
   }
   return ST_QP_LIMIT;
 }
