@@ -18,8 +18,19 @@ time of the study and all its processes (``getrusage`` of the reaped children), 
 and whether the two ``table.md`` are byte-identical (they must be: the work differs in speed
 only). The load average is printed before and after each part.
 
+Part 3 (``--devices-ticks N``, 0 to skip): the devices link of the in-process closed loop
+(``tiva_hil.closed_loop``: the emulator core, the controller core, the frames between them)
+with the PID (its step is a few us, so the tick is nearly all devices), the same nominal
+patient, N ticks of 1 s. Each round runs it in a fresh process on the baseline's code, then on
+this code; the process first sleeps 0.3 s after building the loop (the patient's
+discretisation wakes the BLAS threads, whose spinning would count as CPU time of the ticks),
+then times the N ticks as a whole (CPU: ``time.process_time``, wall: ``time.perf_counter``).
+Prints the median over the rounds of the CPU and wall time per tick of each, their ratios
+baseline / now, and whether the records are identical (``bis_true``, the delivered and the
+commanded rates: the same floats). ``--no-step`` skips part 1.
+
 Run: ``.venv/bin/python bench/bench_speed.py [--baseline 02b254d] [--rounds 3]
-[--study-patients 500]``
+[--study-patients 500] [--devices-ticks 600] [--no-step]``
 """
 
 from __future__ import annotations
@@ -52,6 +63,44 @@ name, method, steps = sys.argv[1], sys.argv[2], int(sys.argv[3])
 data = closed_loop(method, steps, "corrected", name)
 json.dump({"code": controllers.__file__, **{k: v.tolist() for k, v in data.items()}}, sys.stdout)
 """
+
+#: the devices link's closed loop with the PID, on the code its ``PYTHONPATH`` names
+_DEVICES_WORKER = r"""
+import json, sys, time
+import controllers
+from controllers.registry import make_controller
+from patient_emulator.models.pk import Covariates, Sex
+from patient_emulator.models.spec import nominal_spec
+from tiva_hil.closed_loop import ClosedLoop, LoopSettings
+
+ticks, columns = int(sys.argv[1]), sys.argv[2].split(",")
+spec = nominal_spec(Covariates(age_yr=35, height_cm=170, weight_kg=70, sex=Sex.FEMALE))
+loop = ClosedLoop(spec, make_controller("pid", spec, "corrected"), LoopSettings(duration_s=ticks))
+time.sleep(0.3)
+c0, t0 = time.process_time(), time.perf_counter()
+record = loop.run()
+cpu, wall = time.process_time() - c0, time.perf_counter() - t0
+json.dump(
+    {
+        "code": controllers.__file__,
+        "cpu_s": cpu / ticks,
+        "wall_s": wall / ticks,
+        **{c: record.column(c).tolist() for c in columns},
+    },
+    sys.stdout,
+)
+"""
+#: the record columns the devices part compares
+DEVICE_COLUMNS = (
+    "bis_true",
+    "bis_measured",
+    "delivered_propofol_ul_h",
+    "delivered_remifentanil_ul_h",
+    "commanded_propofol_ul_h",
+    "commanded_remifentanil_ul_h",
+    "commanded_propofol_mg_s",
+    "commanded_remifentanil_ug_s",
+)
 
 
 def extract(revision: str, into: Path) -> Path:
@@ -160,19 +209,68 @@ def study_part(baseline: Path, patients: int, tmp: Path) -> None:
     print(f"  table.md identical: {same}")
 
 
+def devices_loop(code: Path, ticks: int) -> dict:
+    """The devices link's loop in a fresh process importing the code of ``code``."""
+    env = {**os.environ, "PYTHONPATH": str(code)}
+    run = subprocess.run(
+        [sys.executable, "-c", _DEVICES_WORKER, str(ticks), ",".join(DEVICE_COLUMNS)],
+        cwd=code,
+        env=env,
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    data = json.loads(run.stdout)
+    if not Path(data["code"]).resolve().is_relative_to(code.resolve()):
+        raise RuntimeError(f"the loop of {code} imported {data['code']}")
+    return data
+
+
+def devices_part(baseline: Path, rounds: int, ticks: int) -> None:
+    print(f"devices link, PID, {ticks} ticks of 1 s, nominal patient; {load()}")
+    runs: dict[str, list[dict]] = {"before": [], "now": []}
+    for _ in range(rounds):
+        for which, code in (("before", baseline), ("now", REPO)):
+            runs[which].append(devices_loop(code, ticks))
+    medians = {}
+    for which in ("before", "now"):
+        cpu = float(np.median([r["cpu_s"] for r in runs[which]]))
+        wall = float(np.median([r["wall_s"] for r in runs[which]]))
+        medians[which] = (cpu, wall)
+        print(
+            f"  {which:6s}: {1e6 * cpu:7.1f} us CPU, {1e6 * wall:7.1f} us wall per tick "
+            f"(median of {rounds} rounds)"
+        )
+    (bc, bw), (nc, nw) = medians["before"], medians["now"]
+    print(f"  ratio before / now: {bc / nc:.2f} x (CPU), {bw / nw:.2f} x (wall)")
+    reference = runs["now"][0]
+    same = all(
+        np.array_equal(np.asarray(r[c]), np.asarray(reference[c]), equal_nan=True)
+        for r in runs["before"] + runs["now"]
+        for c in DEVICE_COLUMNS
+    )
+    print(f"  records identical ({', '.join(DEVICE_COLUMNS)}): {same}")
+    print(f"  {load()}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--baseline", default=DEFAULT_BASELINE, help="git revision")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--study-patients", type=int, default=0, metavar="N")
+    parser.add_argument("--devices-ticks", type=int, default=0, metavar="N")
+    parser.add_argument("--no-step", action="store_true", help="skip part 1 (the MPC step)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-speed-") as tmp_name:
         tmp = Path(tmp_name)
         baseline = extract(args.baseline, tmp / "baseline")
         print(f"baseline: {args.baseline} (in {baseline}); now: {REPO}")
-        step_part(baseline, args.rounds)
+        if not args.no_step:
+            step_part(baseline, args.rounds)
         if args.study_patients:
             study_part(baseline, args.study_patients, tmp)
+        if args.devices_ticks:
+            devices_part(baseline, args.rounds, args.devices_ticks)
 
 
 if __name__ == "__main__":
