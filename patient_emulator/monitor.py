@@ -61,6 +61,7 @@ from dataclasses import dataclass
 
 from protocols.errors import TivaHilError
 from protocols.frames import BisFlags
+from protocols.units import round_half_up
 
 #: BIS is invalid below this SQI, % (PROTOCOL.md 5).
 SQI_VALID_MIN_PCT = 15.0
@@ -79,12 +80,14 @@ class MonitorError(TivaHilError, ValueError):
 
 #: No flag set.
 NO_FLAGS = BisFlags(0)
+#: BIS_VALID as a plain int (a test on the hot path without IntFlag arithmetic)
+_BIS_VALID_BIT = int(BisFlags.BIS_VALID)
 
 
 def _quantise(x: float, step_per_unit: int) -> float:
     """Round to 1/step_per_unit, nearest, halves up (the scaled value is first rounded to 9
     decimals, so that 47.15 is 47.2 although 47.15 * 10 is 471.49999999999994)."""
-    return math.floor(round(x * step_per_unit, 9) + 0.5) / step_per_unit
+    return round_half_up(x * step_per_unit) / step_per_unit
 
 
 def _check_range(name: str, value: float, lo: float, hi: float, unit: str) -> None:
@@ -192,7 +195,7 @@ class BisSample:
 
     @property
     def bis_valid(self) -> bool:
-        return bool(self.flags & BisFlags.BIS_VALID)
+        return bool(int(self.flags) & _BIS_VALID_BIT)
 
 
 def suppression_ratio_pct(bis: float) -> float:
@@ -308,14 +311,18 @@ class BisMonitor:
                     impedance_ohm=None,
                 )
 
-        sqi = min([self._config.sqi_nominal_pct, *(a.sqi_pct for a in artifacts)])
+        if artifacts:
+            sqi = min([self._config.sqi_nominal_pct, *(a.sqi_pct for a in artifacts)])
+            bis += sum(a.bis_offset for a in artifacts)
+        else:  # (the common case: the nominal SQI, no offset)
+            sqi = self._config.sqi_nominal_pct
         sqi = _quantise(sqi, 10)
-        measured = min(max(bis + sum(a.bis_offset for a in artifacts), 0.0), 100.0)
+        measured = min(max(bis, 0.0), 100.0)
         sr = suppression_ratio_pct(measured)
         s = sr / 100.0
         valid = sqi >= SQI_VALID_MIN_PCT
-        if valid:
-            flags |= BisFlags.BIS_VALID
+        if valid:  # (without a fault: no IntFlag arithmetic)
+            flags = BisFlags.BIS_VALID if flags is NO_FLAGS else flags | BisFlags.BIS_VALID
         return BisSample(
             t_s=t_s,
             bis=_quantise(measured, 10) if valid else None,

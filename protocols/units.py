@@ -26,9 +26,17 @@ class UnitError(ProtocolError):
     """A rate or a concentration that has no volume rate (negative, not finite, zero)."""
 
 
+#: how far from a half ``round_half_up`` skips the rounding to 9 decimals (which moves ``x`` by
+#: at most 5e-10 and an ulp, so that it can only decide a value that close to a half)
+_HALF_MARGIN: Final = 1e-6
+
+
 def round_half_up(x: float) -> int:
     """Nearest integer, halves up; ``x`` is first rounded to 9 decimals so that a decimal half
     that binary floating point misses by an ulp (e.g. 2.675 * 100) still rounds up."""
+    nearest = math.floor(x + 0.5)
+    if _HALF_MARGIN < x + 0.5 - nearest < 1.0 - _HALF_MARGIN:
+        return nearest  # not near a half: the rounding to 9 decimals changes nothing
     return math.floor(round(x, 9) + 0.5)
 
 
