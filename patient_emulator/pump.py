@@ -322,12 +322,14 @@ class Delivery:
     @property
     def mean_rate_ul_h(self) -> float:
         """Average volume rate, uL/h."""
-        return self.volume_ul * 3600.0 / self.duration_s if self.duration_s > 0.0 else 0.0
+        duration = self.t_end_s - self.t_start_s
+        return self.volume_ul * 3600.0 / duration if duration > 0.0 else 0.0
 
     @property
     def mean_drug_rate_ug_s(self) -> float:
         """Average drug rate, ug/s."""
-        return self.drug_ug / self.duration_s if self.duration_s > 0.0 else 0.0
+        duration = self.t_end_s - self.t_start_s
+        return self.drug_ug / duration if duration > 0.0 else 0.0
 
     @property
     def mean_drug_rate_mg_s(self) -> float:
@@ -341,6 +343,8 @@ class Delivery:
 
 
 def _check_int(name: str, value: object, hi: int) -> int:
+    if type(value) is int and 0 <= value <= hi:  # the common case, checked first
+        return value
     if not isinstance(value, int) or isinstance(value, bool):
         raise PumpError(f"{name}: must be an integer, got {value!r}")
     if not 0 <= value <= hi:
@@ -855,12 +859,11 @@ class SyringePump:
         while True:
             now = self._t_s
             ul_per_s = self.rate_ul_h / 3600.0
-            # (time, priority, kind) of the events due; the target itself is the last resort
+            # (time, priority, kind) of the events due, each at the target at the latest
             due: list[tuple[float, int, str]] = []
             if ul_per_s > 0.0:
                 if not int(self._alarms) & _NEAR_EMPTY_BIT:
-                    threshold = self._near_empty_ul
-                    t = now + max(self._remaining_ul - threshold, 0.0) / ul_per_s
+                    t = now + max(self._remaining_ul - self._near_empty_ul, 0.0) / ul_per_s
                     if t <= limit:
                         due.append((min(t, t_s), 1, "near_empty"))
                 t = now + self._remaining_ul / ul_per_s
@@ -871,25 +874,24 @@ class SyringePump:
                     if t <= limit:
                         due.append((min(t, t_s), 2, "bolus_end"))
             if self._nmt is NmtState.OPERATIONAL:
-                for prio, deadline, kind in (
-                    (3, self._hold_deadline_s, "hold"),
-                    (4, self._cmd_deadline_s, "cmd_timeout"),
-                    (5, self._hb_deadline_s, "heartbeat"),
-                ):
-                    if deadline is not None and (t := max(deadline, now)) <= limit:
-                        due.append((min(t, t_s), prio, kind))
+                # the deadlines, written out (the hot path: a few times per pump and tick)
+                if (deadline := self._hold_deadline_s) is not None and max(deadline, now) <= limit:
+                    due.append((min(max(deadline, now), t_s), 3, "hold"))
+                if (deadline := self._cmd_deadline_s) is not None and max(deadline, now) <= limit:
+                    due.append((min(max(deadline, now), t_s), 4, "cmd_timeout"))
+                if (deadline := self._hb_deadline_s) is not None and max(deadline, now) <= limit:
+                    due.append((min(max(deadline, now), t_s), 5, "heartbeat"))
             if not due:
                 if t_s != now:
                     self._deliver(ul_per_s * (t_s - now), "target")
                     self._t_s = t_s
                 return
-            due.append((t_s, 9, "target"))
+            # the earliest event comes first (the lower priority at the same time); every event
+            # is due by the target, so the target itself is reached once none is left
             t_event, _, kind = min(due)
             self._deliver(ul_per_s * (t_event - now), kind)
             self._t_s = t_event
             self._handle_event(kind)
-            if kind == "target":
-                return
 
     def _deliver(self, volume_ul: float, kind: str) -> None:
         """Deliver ``volume_ul``; at a volume event the level lands exactly on its target."""
