@@ -11,7 +11,8 @@ remifentanil; rates are mg/s (propofol) and ug/s (remifentanil).
 :class:`Patient` is one patient (scalar API, for the emulator and the controllers);
 :class:`PatientBatch` steps n patients at once with vectorised numpy (the Monte-Carlo study).
 Both discretise with :func:`patient_emulator.models.pk.zoh` (the batch in one stacked call) and take
-their BIS from :func:`patient_emulator.models.pd.bis_from_ce`.
+their BIS from :func:`patient_emulator.models.pd.bis_from_ce` (the patient from its scalar form
+:func:`~patient_emulator.models.pd.bis`, the same float).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from collections.abc import Sequence
 import numpy as np
 import numpy.typing as npt
 
-from patient_emulator.models.pd import bis_from_ce
+from patient_emulator.models.pd import bis, bis_from_ce
 from patient_emulator.models.pk import (
     N_PK_STATES,
     FloatArray,
@@ -135,10 +136,7 @@ class Patient(_Patients):
         self._bis = self._surface(0.0, 0.0)
 
     def _surface(self, ce_p: float, ce_r: float) -> float:
-        pd = self.spec.pd
-        return float(
-            bis_from_ce(ce_p, ce_r, pd.c50p_ug_ml, pd.c50r_ng_ml, pd.gamma, pd.beta, pd.e0, pd.emax)
-        )
+        return bis(self.spec.pd, ce_p, ce_r)
 
     def step(
         self,

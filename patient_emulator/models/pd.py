@@ -72,16 +72,26 @@ def bis_from_ce(
 
 
 def bis(p: BouillonParameters, ce_propofol_ug_ml: float, ce_remifentanil_ng_ml: float) -> float:
-    """Scalar BIS for one patient."""
-    return float(
-        bis_from_ce(
-            ce_propofol_ug_ml,
-            ce_remifentanil_ng_ml,
-            p.c50p_ug_ml,
-            p.c50r_ng_ml,
-            p.gamma,
-            p.beta,
-            p.e0,
-            p.emax,
+    """Scalar BIS for one patient: :func:`bis_from_ce` on floats, the same operations in the same
+    order (the same float, without numpy's overhead on scalars); the power is numpy's, as there
+    (``math.pow`` may differ from it in the last bit)."""
+    up = float(ce_propofol_ug_ml) / p.c50p_ug_ml
+    ur = float(ce_remifentanil_ng_ml) / p.c50r_ng_ml
+    try:
+        phi = up / (up + ur + PHI_EPSILON)
+        interaction = (up + ur) / (1.0 - p.beta * (phi - phi * phi))
+        ig = float(np.power(interaction, float(p.gamma)))
+        return p.e0 - p.emax * ig / (1.0 + ig)
+    except ZeroDivisionError:  # numpy's inf or nan, as the surface gives them
+        return float(
+            bis_from_ce(
+                ce_propofol_ug_ml,
+                ce_remifentanil_ng_ml,
+                p.c50p_ug_ml,
+                p.c50r_ng_ml,
+                p.gamma,
+                p.beta,
+                p.e0,
+                p.emax,
+            )
         )
-    )
