@@ -276,6 +276,9 @@ class EmulatorCore:
         self._monitor_nmt = NmtState.BOOTUP
         self._t_s: float | None = None
         self._deliveries = (_EMPTY, _EMPTY)
+        #: the patient's input of the latest tick: propofol mg/s, remifentanil ug/s (the
+        #: deliveries' means, computed once)
+        self._delivered = (_EMPTY.mean_drug_rate_mg_s, _EMPTY.mean_drug_rate_ug_s)
         self._sample: BisSample | None = None
         self._disturbance_bis = 0.0
         self._noise_bis = 0.0
@@ -323,23 +326,23 @@ class EmulatorCore:
             raise EmulatorError(f"t_s: {t_s!r} is not the next tick, expected {expected} s")
         self._t_s = t = float(t_s)
         bis = self.patient.bis
+        s = self.settings
         if t > 0.0:
-            pp, pr = self.pumps[NODE_PROPOFOL_PUMP], self.pumps[NODE_REMIFENTANIL_PUMP]
-            self._deliveries = (pp.advance(t), pr.advance(t))
-            profile = self.settings.disturbance
+            dp = self.pumps[NODE_PROPOFOL_PUMP].advance(t)
+            dr = self.pumps[NODE_REMIFENTANIL_PUMP].advance(t)
+            self._deliveries = (dp, dr)
+            self._delivered = (dp.mean_drug_rate_mg_s, dr.mean_drug_rate_ug_s)
+            profile = s.disturbance
             self._disturbance_bis = (
                 0.0  # the "null" profile, without numpy on a scalar every tick
                 if profile == "null"
                 else float(compute_disturbance(t, profile).bis)  # type: ignore[arg-type]
             )
-            bis = self.patient.step(
-                self._deliveries[0].mean_drug_rate_mg_s,
-                self._deliveries[1].mean_drug_rate_ug_s,
-                self._disturbance_bis,
-            )
+            bis = self.patient.step(*self._delivered, self._disturbance_bis)
             self._noise_bis = 0.0 if self._noise is None else self._noise.next()
-        self._device_faults(t)
-        if self.settings.exchange_syringes:
+        if s.faults:
+            self._device_faults(t)
+        if s.exchange_syringes:
             self._operator(t)
         self._sample = self.monitor.sample(t, bis + self._noise_bis)
         p1, p2, p3 = _monitor_frames(self._sample)
@@ -382,15 +385,21 @@ class EmulatorCore:
         (and a pump its EMCY frames) only. The emulator process sends these frames on the bus;
         the in-process loop hands them to the controller's device view."""
         frames: list[Frame] = []
+        heartbeats: list[Frame] = []
         for node in PUMPS:
             pump = readings.pump(node)
-            frames.extend(pump.emcy)
-            if self.nmt_state(node) is not NmtState.STOPPED:
-                frames.extend((pump.status, pump.volume))
-        if self._monitor_nmt is not NmtState.STOPPED and not self._monitor_silent(readings.t_s):
-            frames.extend((readings.bis_proc1, readings.bis_proc2, readings.bis_proc3))
-        frames.extend(Heartbeat(node, self.nmt_state(node)) for node in (*PUMPS, NODE_BIS_MONITOR))
-        return tuple(frames)
+            state = self.pumps[node].nmt_state
+            frames += pump.emcy
+            if state is not NmtState.STOPPED:
+                frames += (pump.status, pump.volume)
+            heartbeats.append(Heartbeat(node, state))
+        monitor = self._monitor_nmt
+        if monitor is not NmtState.STOPPED and not (
+            self.settings.faults and self._monitor_silent(readings.t_s)
+        ):
+            frames += (readings.bis_proc1, readings.bis_proc2, readings.bis_proc3)
+        heartbeats.append(Heartbeat(NODE_BIS_MONITOR, monitor))
+        return (*frames, *heartbeats)
 
     def _readings(self, node_id: int, t: float) -> PumpReadings:
         pump = self.pumps[node_id]
@@ -471,7 +480,7 @@ class EmulatorCore:
         """The row of the latest tick (see :class:`EmulatorRecord`)."""
         if self._t_s is None or self._sample is None:
             raise EmulatorError("t_s: no tick yet, call advance(0.0) first")
-        p = self.patient
+        p, sample = self.patient, self._sample
         pp, pr = self.pumps[NODE_PROPOFOL_PUMP], self.pumps[NODE_REMIFENTANIL_PUMP]
         dp, dr = self._deliveries
         return EmulatorRecord(
@@ -479,15 +488,15 @@ class EmulatorCore:
             bis_true=p.bis,
             disturbance_bis=self._disturbance_bis,
             noise_bis=self._noise_bis,
-            bis_measured=self._sample.bis,
-            sqi_pct=self._sample.sqi_pct,
-            bis_valid=self._sample.bis_valid,
+            bis_measured=sample.bis,
+            sqi_pct=sample.sqi_pct,
+            bis_valid=sample.bis_valid,
             ce_propofol_ug_ml=p.ce_propofol_ug_ml,
             cp_propofol_ug_ml=p.cp_propofol_ug_ml,
             ce_remifentanil_ng_ml=p.ce_remifentanil_ng_ml,
             cp_remifentanil_ng_ml=p.cp_remifentanil_ng_ml,
-            delivered_propofol_mg_s=dp.mean_drug_rate_mg_s,
-            delivered_remifentanil_ug_s=dr.mean_drug_rate_ug_s,
+            delivered_propofol_mg_s=self._delivered[0],
+            delivered_remifentanil_ug_s=self._delivered[1],
             delivered_propofol_ml_h=dp.mean_rate_ul_h / 1000.0,
             delivered_remifentanil_ml_h=dr.mean_rate_ul_h / 1000.0,
             propofol_rate_ul_h=pp.rate_ul_h,
