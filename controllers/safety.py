@@ -33,6 +33,7 @@ supervising both.
 from __future__ import annotations
 
 import enum
+import itertools
 from collections import deque
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -135,9 +136,11 @@ class SafetyMonitor:
     def _allowed_ul_h(self, pump: _Pump, t_s: float) -> int:
         """The largest rate in force at some time of [t_s - window, t_s)."""
         start = t_s - self.ack_window_s + _TIME_EPS_S
-        rates = list(pump.rates)
-        ends = [t for t, _ in rates[1:]] + [float("inf")]
-        return max(rate for (_, rate), end in zip(rates, ends, strict=True) if end > start)
+        allowed = pump.rates[-1][1]  # the latest rate is in force until now
+        for (_, rate), (end, _) in itertools.pairwise(pump.rates):
+            if end > start and rate > allowed:  # each earlier one until the next one's start
+                allowed = rate
+        return allowed
 
     # ---------------------------------------------------------------- what the pumps report
 
@@ -178,16 +181,14 @@ class SafetyMonitor:
 
     def _check_status(self, t_s: float, pump: _Pump, status: PumpStatus) -> list[SafetyFinding]:
         findings: list[SafetyFinding | None] = []
-        allowed = self._allowed_ul_h(pump, t_s)
         if status.state is PumpState.BOLUS:
             findings.append(
                 self._finding(
                     t_s, pump, SafetyKind.RATE_MISMATCH, "BOLUS, never commanded by the controller"
                 )
             )
-        elif (
-            status.state is PumpState.INFUSING
-            and status.rate_ul_h > allowed * (1.0 + RATE_TOLERANCE) + 1
+        elif status.state is PumpState.INFUSING and status.rate_ul_h > (
+            (allowed := self._allowed_ul_h(pump, t_s)) * (1.0 + RATE_TOLERANCE) + 1
         ):
             findings.append(
                 self._finding(

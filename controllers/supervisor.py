@@ -357,6 +357,7 @@ class ControllerCore:
         self._last_t_s: float | None = None
         self._holding = False
         self._diagnostics: Diagnostics | None = None
+        self._held_fields = _held(None)  # the step row's fields of the latest diagnostics
         self.safety = SafetyMonitor(
             {p.node_id: p.safety_objects() for p in (propofol, remifentanil)}
         )
@@ -448,6 +449,7 @@ class ControllerCore:
             out = self.controller.step(bis, t)
             ran = True
             self._diagnostics = out.diagnostics
+            self._held_fields = _held(out.diagnostics)
             for e in out.diagnostics.events:
                 events.append(
                     SupervisorEvent(
@@ -515,7 +517,7 @@ class ControllerCore:
             remifentanil_clamped=r.clamped,
             propofol_state=None if p_status is None else p_status.state.name,
             remifentanil_state=None if r_status is None else r_status.state.name,
-            **_held(self._diagnostics),  # type: ignore[arg-type]
+            **self._held_fields,  # type: ignore[arg-type]
         )
         return TickOutput(
             tuple(commands),
