@@ -483,6 +483,20 @@ class PumpCmd:
     counter: int = dataclasses.field(default=0, kw_only=True)
 
     def __post_init__(self) -> None:
+        # the common case first: every field already of its type and in range (no call)
+        if (
+            type(self.node_id) is int
+            and self.node_id in PUMP_NODE_IDS
+            and type(self.command) is PumpCommand
+            and type(self.cmd_seq) is int
+            and 0 <= self.cmd_seq <= _U8
+            and type(self.argument) is int
+            and 0 <= self.argument <= _U32
+            and (self.argument == 0 or self.command in _ARGUMENT_NAMES)
+            and type(self.counter) is int
+            and 0 <= self.counter <= COUNTER_MAX
+        ):
+            return
         _pump_node_id(self.NAME, self.node_id)
         command = _enum(self.NAME, "command", self.command, PumpCommand)
         object.__setattr__(self, "command", command)
@@ -581,6 +595,22 @@ class PumpStatus:
     counter: int = dataclasses.field(default=0, kw_only=True)
 
     def __post_init__(self) -> None:
+        # the common case first: every field already of its type and in range (no call)
+        if (
+            type(self.node_id) is int
+            and self.node_id in PUMP_NODE_IDS
+            and type(self.state) is PumpState
+            and type(self.alarms) is PumpAlarm
+            and self.alarms >= 0
+            and not int(self.alarms) & ~_mask(PumpAlarm)
+            and type(self.rate_ul_h) is int
+            and 0 <= self.rate_ul_h <= _U24
+            and type(self.cmd_seq_ack) is int
+            and 0 <= self.cmd_seq_ack <= _U8
+            and type(self.counter) is int
+            and 0 <= self.counter <= COUNTER_MAX
+        ):
+            return
         _pump_node_id(self.NAME, self.node_id)
         object.__setattr__(self, "state", _enum(self.NAME, "state", self.state, PumpState))
         object.__setattr__(self, "alarms", _flags(self.NAME, "alarms", self.alarms, PumpAlarm))
@@ -651,6 +681,18 @@ class PumpVolume:
     counter: int = dataclasses.field(default=0, kw_only=True)
 
     def __post_init__(self) -> None:
+        # the common case first: every field already of its type and in range (no call)
+        if (
+            type(self.node_id) is int
+            and self.node_id in PUMP_NODE_IDS
+            and type(self.volume_infused_ul) is int
+            and 0 <= self.volume_infused_ul <= _U32
+            and type(self.syringe_remaining_x10_ml) is int
+            and 0 <= self.syringe_remaining_x10_ml <= _U16 - 1
+            and type(self.counter) is int
+            and 0 <= self.counter <= COUNTER_MAX
+        ):
+            return
         _pump_node_id(self.NAME, self.node_id)
         _int(self.NAME, "volume_infused_ul", self.volume_infused_ul, 0, _U32, "uL")
         _measure(
@@ -729,6 +771,18 @@ class BisProc1:
     counter: int = dataclasses.field(default=0, kw_only=True)
 
     def __post_init__(self) -> None:
+        # the common case first: every field already of its type and in range (no call)
+        if (
+            type(self.bis_x10) is int
+            and (0 <= self.bis_x10 <= _PERCENT_X10_MAX or self.bis_x10 == NO_VALUE)
+            and type(self.sqi_x10_pct) is int
+            and (0 <= self.sqi_x10_pct <= _PERCENT_X10_MAX or self.sqi_x10_pct == NO_VALUE)
+            and type(self.sr_x10_pct) is int
+            and (0 <= self.sr_x10_pct <= _PERCENT_X10_MAX or self.sr_x10_pct == NO_VALUE)
+            and type(self.counter) is int
+            and 0 <= self.counter <= COUNTER_MAX
+        ):
+            return
         _measure(self.NAME, "bis_x10", self.bis_x10, _PERCENT_X10_MAX, "in 0.1")
         _measure(self.NAME, "sqi_x10_pct", self.sqi_x10_pct, _PERCENT_X10_MAX, "in 0.1 %")
         _measure(self.NAME, "sr_x10_pct", self.sr_x10_pct, _PERCENT_X10_MAX, "in 0.1 %")
@@ -804,6 +858,18 @@ class BisProc2:
     counter: int = dataclasses.field(default=0, kw_only=True)
 
     def __post_init__(self) -> None:
+        # the common case first: every field already of its type and in range (no call)
+        if (
+            type(self.emg_x100_db) is int
+            and 0 <= self.emg_x100_db <= _U16  # 0..0xFFFE, or NO_VALUE
+            and type(self.sef95_x100_hz) is int
+            and 0 <= self.sef95_x100_hz <= _U16
+            and type(self.total_power_x100_db) is int
+            and 0 <= self.total_power_x100_db <= _U16
+            and type(self.counter) is int
+            and 0 <= self.counter <= COUNTER_MAX
+        ):
+            return
         _measure(self.NAME, "emg_x100_db", self.emg_x100_db, _U16 - 1, "in 0.01 dB")
         _measure(self.NAME, "sef95_x100_hz", self.sef95_x100_hz, _U16 - 1, "in 0.01 Hz")
         _measure(self.NAME, "total_power_x100_db", self.total_power_x100_db, _U16 - 1, "in 0.01 dB")
@@ -896,6 +962,19 @@ class BisProc3:
     counter: int = dataclasses.field(default=0, kw_only=True)
 
     def __post_init__(self) -> None:
+        # the common case first: every field already of its type and in range (no call)
+        if (
+            type(self.flags) is BisFlags
+            and self.flags >= 0
+            and not int(self.flags) & ~_mask(BisFlags)
+            and type(self.burst_count_per_min) is int
+            and 0 <= self.burst_count_per_min <= _U8
+            and type(self.impedance_raw_ohm) is int
+            and 0 <= self.impedance_raw_ohm <= _U16  # 0..0xFFFE, or NO_VALUE
+            and type(self.counter) is int
+            and 0 <= self.counter <= COUNTER_MAX
+        ):
+            return
         object.__setattr__(self, "flags", _flags(self.NAME, "flags", self.flags, BisFlags))
         _int(self.NAME, "burst_count_per_min", self.burst_count_per_min, 0, _U8, "/min")
         _measure(self.NAME, "impedance_raw_ohm", self.impedance_raw_ohm, _U16 - 1, "ohm")
@@ -1050,6 +1129,12 @@ class Heartbeat:
     state: NmtState
 
     def __post_init__(self) -> None:
+        if (  # the common case first (no call)
+            type(self.node_id) is int
+            and NODE_ID_MIN <= self.node_id <= NODE_ID_MAX
+            and type(self.state) is NmtState
+        ):
+            return
         _node_id(self.NAME, self.node_id)
         object.__setattr__(self, "state", _enum(self.NAME, "state", self.state, NmtState))
 
