@@ -874,12 +874,13 @@ class SyringePump:
                     if t <= limit:
                         due.append((min(t, t_s), 2, "bolus_end"))
             if self._nmt is NmtState.OPERATIONAL:
-                # the deadlines, written out (the hot path: a few times per pump and tick)
-                if (deadline := self._hold_deadline_s) is not None and max(deadline, now) <= limit:
+                # the deadlines, written out (the hot path: a few times per pump and tick); one
+                # already past is due now (now <= t_s <= limit: only the deadline is compared)
+                if (deadline := self._hold_deadline_s) is not None and deadline <= limit:
                     due.append((min(max(deadline, now), t_s), 3, "hold"))
-                if (deadline := self._cmd_deadline_s) is not None and max(deadline, now) <= limit:
+                if (deadline := self._cmd_deadline_s) is not None and deadline <= limit:
                     due.append((min(max(deadline, now), t_s), 4, "cmd_timeout"))
-                if (deadline := self._hb_deadline_s) is not None and max(deadline, now) <= limit:
+                if (deadline := self._hb_deadline_s) is not None and deadline <= limit:
                     due.append((min(max(deadline, now), t_s), 5, "heartbeat"))
             if not due:
                 if t_s != now:
