@@ -515,8 +515,9 @@ class ControllerCore:
             remifentanil_rate_ul_h=commanded[NODE_REMIFENTANIL_PUMP],
             propofol_clamped=p.clamped,
             remifentanil_clamped=r.clamped,
-            propofol_state=None if p_status is None else p_status.state.name,
-            remifentanil_state=None if r_status is None else r_status.state.name,
+            # (``_name_``: the member's name, without the lookup of enum's ``name`` property)
+            propofol_state=None if p_status is None else p_status.state._name_,
+            remifentanil_state=None if r_status is None else r_status.state._name_,
             **self._held_fields,  # type: ignore[arg-type]
         )
         return TickOutput(

@@ -30,6 +30,7 @@ monitor model raises no EMCY.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -230,6 +231,12 @@ def _monitor_frames(sample: BisSample) -> tuple[BisProc1, BisProc2, BisProc3]:
     return p1, p2, p3
 
 
+@functools.cache
+def _heartbeat(node_id: int, state: NmtState) -> Heartbeat:
+    """The heartbeat of a node in a state (a frozen value: one per node and state)."""
+    return Heartbeat(node_id, state)
+
+
 _EMPTY = Delivery(0.0, 0.0, 0.0, 0.0)
 
 
@@ -392,13 +399,13 @@ class EmulatorCore:
             frames += pump.emcy
             if state is not NmtState.STOPPED:
                 frames += (pump.status, pump.volume)
-            heartbeats.append(Heartbeat(node, state))
+            heartbeats.append(_heartbeat(node, state))
         monitor = self._monitor_nmt
         if monitor is not NmtState.STOPPED and not (
             self.settings.faults and self._monitor_silent(readings.t_s)
         ):
             frames += (readings.bis_proc1, readings.bis_proc2, readings.bis_proc3)
-        heartbeats.append(Heartbeat(NODE_BIS_MONITOR, monitor))
+        heartbeats.append(_heartbeat(NODE_BIS_MONITOR, monitor))
         return (*frames, *heartbeats)
 
     def _readings(self, node_id: int, t: float) -> PumpReadings:
@@ -501,13 +508,14 @@ class EmulatorCore:
             delivered_remifentanil_ml_h=dr.mean_rate_ul_h / 1000.0,
             propofol_rate_ul_h=pp.rate_ul_h,
             remifentanil_rate_ul_h=pr.rate_ul_h,
-            propofol_state=pp.state.name,
-            remifentanil_state=pr.state.name,
+            # (``_name_``: the member's name, without the lookup of enum's ``name`` property)
+            propofol_state=pp.state._name_,
+            remifentanil_state=pr.state._name_,
             propofol_alarms=int(pp.alarms),
             remifentanil_alarms=int(pr.alarms),
-            propofol_nmt=pp.nmt_state.name,
-            remifentanil_nmt=pr.nmt_state.name,
-            monitor_nmt=self._monitor_nmt.name,
+            propofol_nmt=pp.nmt_state._name_,
+            remifentanil_nmt=pr.nmt_state._name_,
+            monitor_nmt=self._monitor_nmt._name_,
             propofol_infused_ul=pp.infused_ul,
             remifentanil_infused_ul=pr.infused_ul,
         )

@@ -81,6 +81,8 @@ LINK_MODES: tuple[str, ...] = ("devices", "ideal")
 EMULATOR_TICK_S = 1.0
 #: Relative tolerance for a duration or sampling time to be a whole number of ticks.
 _GRID_RTOL = 1e-9
+#: Pump alarm bit 6 (not operational) as a plain int: the record's alarms leave it out.
+_NOT_OPERATIONAL_BIT = int(PumpAlarm.NOT_OPERATIONAL)
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -351,7 +353,6 @@ class ClosedLoop:
         for command in out.commands:
             emulator.apply_command(command.node_id, command)
         e, step = emulator.record(), out.step
-        not_operational = int(PumpAlarm.NOT_OPERATIONAL)
         return TickRecord(
             t_s=t,
             bis_true=e.bis_true,
@@ -373,8 +374,8 @@ class ClosedLoop:
             controller_acted=step.controller_ran,
             disturbance_bis=e.disturbance_bis,
             noise_bis=e.noise_bis,
-            propofol_pump_alarms=e.propofol_alarms & ~not_operational,
-            remifentanil_pump_alarms=e.remifentanil_alarms & ~not_operational,
+            propofol_pump_alarms=e.propofol_alarms & ~_NOT_OPERATIONAL_BIT,
+            remifentanil_pump_alarms=e.remifentanil_alarms & ~_NOT_OPERATIONAL_BIT,
             diagnostics=out.diagnostics,
             emulator=e,
             supervisor=step,
