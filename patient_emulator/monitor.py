@@ -230,6 +230,8 @@ class BisMonitor:
         self._inputs: deque[float] | None = (
             deque(maxlen=c.delay_s + max(c.smoothing_s, 1)) if c.smoothing_s or c.delay_s else None
         )
+        #: the reported SQI without an artifact (the config is frozen: quantised once)
+        self._sqi_nominal = _quantise(c.sqi_nominal_pct, 10)
 
     @property
     def config(self) -> MonitorConfig:
@@ -312,11 +314,12 @@ class BisMonitor:
                 )
 
         if artifacts:
-            sqi = min([self._config.sqi_nominal_pct, *(a.sqi_pct for a in artifacts)])
+            sqi = _quantise(
+                min([self._config.sqi_nominal_pct, *(a.sqi_pct for a in artifacts)]), 10
+            )
             bis += sum(a.bis_offset for a in artifacts)
         else:  # (the common case: the nominal SQI, no offset)
-            sqi = self._config.sqi_nominal_pct
-        sqi = _quantise(sqi, 10)
+            sqi = self._sqi_nominal
         measured = min(max(bis, 0.0), 100.0)
         sr = suppression_ratio_pct(measured)
         s = sr / 100.0

@@ -168,6 +168,9 @@ SOUNDING = PumpAlarm.OCCLUSION | PumpAlarm.SYRINGE_NEAR_EMPTY | PumpAlarm.SYRING
 #: The near-empty bit as a plain int (a test on the hot path without IntFlag arithmetic).
 _NEAR_EMPTY_BIT = int(PumpAlarm.SYRINGE_NEAR_EMPTY)
 _COMM_FAULT_BITS = int(COMM_FAULT)
+#: the commands that take an argument, and those that would deliver (refused in an alarm)
+_WITH_ARGUMENT = (PumpCommand.SET_RATE, PumpCommand.BOLUS)
+_DELIVERING = (PumpCommand.RUN, PumpCommand.SET_RATE, PumpCommand.BOLUS)
 
 
 class CommandResult(enum.Enum):
@@ -681,10 +684,10 @@ class SyringePump:
     def _apply(self, command: PumpCommand, argument: int) -> str | None:
         """Apply an accepted-if-possible command; returns the rejection reason or None."""
         cfg = self._config
-        if argument != 0 and command not in (PumpCommand.SET_RATE, PumpCommand.BOLUS):
+        if argument != 0 and command not in _WITH_ARGUMENT:
             return f"argument must be 0, got {argument}"
         comm_fault = bool(int(self._alarms) & _COMM_FAULT_BITS)
-        if command in (PumpCommand.RUN, PumpCommand.SET_RATE, PumpCommand.BOLUS):
+        if command in _DELIVERING:
             if self._state is PumpState.ALARM:
                 return "not allowed in state ALARM (CLEAR_ALARM first)"
             if comm_fault:
