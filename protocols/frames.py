@@ -245,6 +245,11 @@ def _mask(kind: type[enum.IntFlag]) -> int:
     return functools.reduce(operator.or_, (member.value for member in kind), 0)
 
 
+#: every bit of the alarms and of the BIS flags (the common case's checks)
+_PUMP_ALARM_BITS: Final = _mask(PumpAlarm)
+_BIS_FLAG_BITS: Final = _mask(BisFlags)
+
+
 def _flags(frame: str, field: str, value: object, kind: type[_Fl]) -> _Fl:
     mask = _mask(kind)
     if isinstance(value, bool) or not isinstance(value, int) or int(value) & ~mask or value < 0:
@@ -602,7 +607,7 @@ class PumpStatus:
             and type(self.state) is PumpState
             and type(self.alarms) is PumpAlarm
             and self.alarms >= 0
-            and not int(self.alarms) & ~_mask(PumpAlarm)
+            and not int(self.alarms) & ~_PUMP_ALARM_BITS
             and type(self.rate_ul_h) is int
             and 0 <= self.rate_ul_h <= _U24
             and type(self.cmd_seq_ack) is int
@@ -966,7 +971,7 @@ class BisProc3:
         if (
             type(self.flags) is BisFlags
             and self.flags >= 0
-            and not int(self.flags) & ~_mask(BisFlags)
+            and not int(self.flags) & ~_BIS_FLAG_BITS
             and type(self.burst_count_per_min) is int
             and 0 <= self.burst_count_per_min <= _U8
             and type(self.impedance_raw_ohm) is int
