@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from patient_emulator.models.pd import BouillonParameters
+from patient_emulator.models.pd import BouillonParameters, bis, bis_from_ce
 from patient_emulator.models.pk import REFERENCE_MAN, Covariates, Sex, discrete_matrices
 from patient_emulator.models.spec import PatientSpec, nominal_spec
 from patient_emulator.patient import Patient, PatientBatch
@@ -54,6 +54,26 @@ def test_plasma_after_one_second_matches_hand_value() -> None:
     hand = 2.0 / k.v1_l * (1.0 - k_out / 2.0)
     assert p.cp_propofol_ug_ml == pytest.approx(hand, rel=1e-4)
     assert p.cp_remifentanil_ng_ml == 0.0
+
+
+def test_scalar_surface_is_the_vectorised_one_bit_for_bit() -> None:
+    # Patient takes its BIS from pd.bis (floats); it must be bis_from_ce's float exactly
+    rng = np.random.default_rng(2)
+    for _ in range(2000):
+        pd = BouillonParameters(
+            c50p_ug_ml=rng.uniform(1.0, 8.0),
+            c50r_ng_ml=rng.uniform(5.0, 40.0),
+            gamma=rng.uniform(1.0, 5.0),
+            beta=rng.choice([0.0, rng.uniform(0.0, 3.0)]),
+            e0=rng.uniform(80.0, 100.0),
+            emax=rng.uniform(80.0, 100.0),
+        )
+        ce_p = np.float64(rng.uniform(0.0, 10.0) * (rng.random() < 0.9))
+        ce_r = np.float64(rng.uniform(0.0, 30.0) * (rng.random() < 0.7))
+        expected = bis_from_ce(
+            ce_p, ce_r, pd.c50p_ug_ml, pd.c50r_ng_ml, pd.gamma, pd.beta, pd.e0, pd.emax
+        )
+        assert bis(pd, ce_p, ce_r) == float(expected)
 
 
 def test_bis_disturbance_adds_to_bis_and_leaves_state_alone() -> None:

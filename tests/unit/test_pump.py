@@ -4,6 +4,7 @@ volume accounting against hand-computed values."""
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 import pytest
@@ -42,6 +43,7 @@ from protocols.ids import NODE_PROPOFOL_PUMP, NODE_REMIFENTANIL_PUMP
 from protocols.units import (
     UnitError,
     mg_s_from_ul_h,
+    round_half_up,
     ug_s_from_ul_h,
     ul_h_from_mg_s,
     ul_h_from_ug_s,
@@ -201,6 +203,26 @@ def test_conversion_rounds_to_nearest_ul_h_halves_up() -> None:
     assert ul_h_from_mg_s(12_500 * 20_000 / 3.6e9, 20_000) == 12_500
     # 0.0001 mg/s of 20 mg/mL = 18 uL/h exactly
     assert ul_h_from_mg_s(0.0001, 20_000) == 18
+
+
+@settings(max_examples=400, deadline=None)
+@given(
+    st.integers(-(10**9), 10**9),
+    st.one_of(
+        st.floats(0.0, 1.0, exclude_max=True),  # anywhere between two integers
+        st.floats(-1e-6, 1e-6).map(lambda d: 0.5 + d),  # within a hair of a half
+    ),
+)
+def test_round_half_up_is_the_nine_decimal_rule(n: int, fraction: float) -> None:
+    # the shortcut away from halves gives what rounding to 9 decimals first gives
+    x = n + fraction
+    assert round_half_up(x) == math.floor(round(x, 9) + 0.5)
+    assert round_half_up(-x) == math.floor(round(-x, 9) + 0.5)
+
+
+def test_round_half_up_rounds_a_decimal_half_up() -> None:
+    assert round_half_up(2.675 * 100) == 268  # 267.49999999999997
+    assert (round_half_up(0.5), round_half_up(-0.5), round_half_up(1.4999999)) == (1, 0, 1)
 
 
 @pytest.mark.parametrize(
