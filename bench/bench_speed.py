@@ -22,9 +22,8 @@ Part 3 (``--devices-ticks N``, 0 to skip): the devices link of the in-process cl
 (``tiva_hil.closed_loop``: the emulator core, the controller core, the frames between them)
 with the PID (its step is a few us, so the tick is nearly all devices), the same nominal
 patient, N ticks of 1 s. Each round runs it in a fresh process on the baseline's code, then on
-this code; the process first sleeps 0.3 s after building the loop (the patient's
-discretisation wakes the BLAS threads, whose spinning would count as CPU time of the ticks),
-then times the N ticks as a whole (CPU: ``time.process_time``, wall: ``time.perf_counter``).
+this code, and times the N ticks as a whole (CPU: ``time.process_time``, wall:
+``time.perf_counter``).
 Prints the median over the rounds of the CPU and wall time per tick of each, their ratios
 baseline / now, and whether the records are identical (``bis_true``, the delivered and the
 commanded rates: the same floats). ``--no-step`` skips part 1.
@@ -76,7 +75,6 @@ from tiva_hil.closed_loop import ClosedLoop, LoopSettings
 ticks, columns = int(sys.argv[1]), sys.argv[2].split(",")
 spec = nominal_spec(Covariates(age_yr=35, height_cm=170, weight_kg=70, sex=Sex.FEMALE))
 loop = ClosedLoop(spec, make_controller("pid", spec, "corrected"), LoopSettings(duration_s=ticks))
-time.sleep(0.3)
 c0, t0 = time.process_time(), time.perf_counter()
 record = loop.run()
 cpu, wall = time.process_time() - c0, time.perf_counter() - t0
@@ -103,6 +101,18 @@ DEVICE_COLUMNS = (
 )
 
 
+def _environment(code: Path) -> dict[str, str]:
+    """The workers' environment: imports from ``code``, and one OpenBLAS thread, as in the
+    study's workers (with its default threads, the small matrix products of the patient's
+    discretisation and the EKFs leave BLAS threads spinning on the other core, CPU time that
+    is not the loop's)."""
+    return {
+        **os.environ,
+        "PYTHONPATH": str(code),
+        "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "1"),
+    }
+
+
 def extract(revision: str, into: Path) -> Path:
     """The revision's tree in ``into`` (git archive), for import from there."""
     archive = subprocess.run(
@@ -115,7 +125,7 @@ def extract(revision: str, into: Path) -> Path:
 
 def closed_loop(code: Path, name: str, method: str) -> dict[str, np.ndarray]:
     """The closed loop in a fresh process importing the code of ``code``."""
-    env = {**os.environ, "PYTHONPATH": str(code)}
+    env = _environment(code)
     run = subprocess.run(
         [sys.executable, "-c", _WORKER, name, method, str(STEPS), str(REPO / "bench")],
         cwd=code,
@@ -182,7 +192,7 @@ def study(code: Path, patients: int, out: Path) -> tuple[float, float]:
     args = ["study", "--controllers", "pid,nmpc,mmpc", "--patients", str(patients)]
     args += ["--jobs", "2", "--seed", "0", "--no-progress", "--out", str(out)]
     script = f"import sys; from tiva_hil import cli; sys.exit(cli.main({args!r}))"
-    env = {**os.environ, "PYTHONPATH": str(code)}
+    env = _environment(code)
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     subprocess.run(
@@ -211,7 +221,7 @@ def study_part(baseline: Path, patients: int, tmp: Path) -> None:
 
 def devices_loop(code: Path, ticks: int) -> dict:
     """The devices link's loop in a fresh process importing the code of ``code``."""
-    env = {**os.environ, "PYTHONPATH": str(code)}
+    env = _environment(code)
     run = subprocess.run(
         [sys.executable, "-c", _DEVICES_WORKER, str(ticks), ",".join(DEVICE_COLUMNS)],
         cwd=code,
