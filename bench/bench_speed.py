@@ -12,8 +12,9 @@ in a fresh process, so that the machine's load falls on both alike. The IPOPT pe
 difference between the baseline's loop and this one (0: the same floats).
 
 Part 2 (``--study-patients N``, 0 to skip): ``tiva-hil study --controllers pid,nmpc,mmpc
---patients N --jobs 2`` (10-min inductions, default preset), run by the baseline's code and by
-this code, one after the other, each in a fresh output folder. Prints the wall time, the CPU
+--patients N --preset aubouin2023 --jobs 2`` (10-min inductions; the corrected population, the
+default one when the work began, under each revision's name for it), run by the baseline's
+code and by this code, one after the other, each in a fresh output folder. Prints the wall time, the CPU
 time of the study and all its processes (``getrusage`` of the reaped children), their ratio,
 and whether the two ``table.md`` are byte-identical (they must be: the work differs in speed
 only). The load average is printed before and after each part.
@@ -187,9 +188,18 @@ def step_part(baseline: Path, rounds: int) -> None:
     print(f"  {load()}")
 
 
+def _corrected_preset(code: Path) -> str:
+    """The name of the corrected study's population in the tree ``code``: ``aubouin2023``,
+    called ``default`` (then the default preset) in the revisions before its rename. Both
+    studies draw the same patients whichever preset is now the default."""
+    population = (code / "patient_emulator" / "models" / "population.py").read_text()
+    return "aubouin2023" if '"aubouin2023"' in population else "default"
+
+
 def study(code: Path, patients: int, out: Path) -> tuple[float, float]:
     """Wall and CPU time (s) of the 3-controller study run by the code of ``code``."""
     args = ["study", "--controllers", "pid,nmpc,mmpc", "--patients", str(patients)]
+    args += ["--preset", _corrected_preset(code)]
     args += ["--jobs", "2", "--seed", "0", "--no-progress", "--out", str(out)]
     script = f"import sys; from tiva_hil import cli; sys.exit(cli.main({args!r}))"
     env = _environment(code)
