@@ -14,10 +14,10 @@ difference between the baseline's loop and this one (0: the same floats).
 Part 2 (``--study-patients N``, 0 to skip): ``tiva-hil study --controllers pid,nmpc,mmpc
 --patients N --preset aubouin2023 --jobs 2`` (10-min inductions; the corrected population, the
 default one when the work began, under each revision's name for it), run by the baseline's
-code and by this code, one after the other, each in a fresh output folder. Prints the wall time, the CPU
-time of the study and all its processes (``getrusage`` of the reaped children), their ratio,
-and whether the two ``table.md`` are byte-identical (they must be: the work differs in speed
-only). The load average is printed before and after each part.
+code and by this code, one after the other, each in a fresh output folder. Prints the wall
+time, the CPU time of the study and all its processes (``getrusage`` of the reaped children),
+their ratio, and whether the two ``table.md`` are byte-identical (they must be: the work
+differs in speed only). The load average is printed before and after each part.
 
 Part 3 (``--devices-ticks N``, 0 to skip): the devices link of the in-process closed loop
 (``tiva_hil.closed_loop``: the emulator core, the controller core, the frames between them)
