@@ -124,13 +124,13 @@ def extract(revision: str, into: Path) -> Path:
     return into
 
 
-def closed_loop(code: Path, name: str, method: str) -> dict[str, np.ndarray]:
-    """The closed loop in a fresh process importing the code of ``code``."""
-    env = _environment(code)
+def _in_fresh_process(code: Path, script: str, *args: str) -> dict:
+    """What ``script`` prints as JSON, run in a fresh process importing the code of ``code``
+    (checked: its ``code`` entry names the module file it imported)."""
     run = subprocess.run(
-        [sys.executable, "-c", _WORKER, name, method, str(STEPS), str(REPO / "bench")],
+        [sys.executable, "-c", script, *args],
         cwd=code,
-        env=env,
+        env=_environment(code),
         check=True,
         capture_output=True,
         text=True,
@@ -138,6 +138,12 @@ def closed_loop(code: Path, name: str, method: str) -> dict[str, np.ndarray]:
     data = json.loads(run.stdout)
     if not Path(data["code"]).resolve().is_relative_to(code.resolve()):
         raise RuntimeError(f"the loop of {code} imported {data['code']}")
+    return data
+
+
+def closed_loop(code: Path, name: str, method: str) -> dict[str, np.ndarray]:
+    """The closed loop in a fresh process importing the code of ``code``."""
+    data = _in_fresh_process(code, _WORKER, name, method, str(STEPS), str(REPO / "bench"))
     return {k: np.asarray(v) for k, v in data.items() if k != "code"}
 
 
@@ -231,19 +237,7 @@ def study_part(baseline: Path, patients: int, tmp: Path) -> None:
 
 def devices_loop(code: Path, ticks: int) -> dict:
     """The devices link's loop in a fresh process importing the code of ``code``."""
-    env = _environment(code)
-    run = subprocess.run(
-        [sys.executable, "-c", _DEVICES_WORKER, str(ticks), ",".join(DEVICE_COLUMNS)],
-        cwd=code,
-        env=env,
-        check=True,
-        capture_output=True,
-        text=True,
-    )
-    data = json.loads(run.stdout)
-    if not Path(data["code"]).resolve().is_relative_to(code.resolve()):
-        raise RuntimeError(f"the loop of {code} imported {data['code']}")
-    return data
+    return _in_fresh_process(code, _DEVICES_WORKER, str(ticks), ",".join(DEVICE_COLUMNS))
 
 
 def devices_part(baseline: Path, rounds: int, ticks: int) -> None:
