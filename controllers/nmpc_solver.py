@@ -397,7 +397,7 @@ def _compile(functions: dict[str, ca.Function], horizon: int, library: Path, com
             subprocess.run([compiler, *args], check=True, capture_output=True, text=True)
 
         # the generated straight-line code: -O1 is as fast as -O2 (measured) and compiles in
-        # half the time; the method's loops gain from -O2
+        # half the time; the method's loops are compiled with -O3 (vectorised)
         run("-O1", "-fPIC", "-c", "-o", str(tmp / "nmpc.o"), str(tmp / "nmpc.c"))
         run("-O3", "-fPIC", "-c", f"-DTIVA_N={horizon}", "-o", str(tmp / "sqp.o"), str(_METHOD_C))
         run("-shared", "-o", str(tmp_library), str(tmp / "nmpc.o"), str(tmp / "sqp.o"), "-lm")
@@ -444,6 +444,7 @@ _NATIVE_STATUS = {
     3: "not finite",
     4: "Hessian not positive definite",
     5: "workspace too small",
+    6: "QP working-set change limit",
 }
 
 
@@ -485,7 +486,7 @@ class NmpcSolver:
     structure : NmpcStructure
         Horizon, weights and bounds.
     method : {"sqp", "ipopt"}
-        ``"sqp"``: the compiled Gauss-Newton projected-Newton method (fast; CasADi's
+        ``"sqp"``: the compiled Gauss-Newton SQP of ``nmpc_sqp.c`` (fast; CasADi's
         ``sqpmethod`` with DAQP where nothing can be compiled). ``"ipopt"``: IPOPT with the
         exact Hessian at tolerance 1e-10 (the reference).
     cache_dir : Path, optional
@@ -551,7 +552,7 @@ class NmpcSolver:
             if isinstance(loaded, _Native):
                 self._native = loaded
                 self._r_weight = np.asarray(structure.r_weight, dtype=float)
-                self._info = np.zeros(2)
+                self._info = np.zeros(1)  # the iterations
                 work = loaded.work
                 self._native_solve = functools.partial(
                     loaded.lib.tiva_nmpc_solve,
@@ -565,33 +566,32 @@ class NmpcSolver:
                 self._evaluate = functools.partial(
                     loaded.lib.tiva_nmpc_eval, *map(_address, (self._x, self._p, self._out, work))
                 )
-                self._warm_up()
-                return
-            evaluation = loaded["nmpc_eval"]
-            solver = ca.nlpsol(
-                "nmpc_sqp",
-                "sqpmethod",
-                loaded["nmpc_fg"],
-                {
-                    "jac_fg": loaded["nmpc_jac_fg"],
-                    "hess_lag": loaded["nmpc_hess_lag"],
-                    "qpsol": "daqp",
-                    "qpsol_options": {"error_on_fail": False},
-                    "max_iter": int(options["max_iter"]),
-                    "tol_du": float(options["tol"]),
-                    "tol_pr": float(options["tol"]),
-                    "print_header": False,
-                    "print_iteration": False,
-                    "print_status": False,
-                    "print_time": False,
-                    "error_on_fail": False,
-                    "no_nlp_grad": True,
-                    "calc_lam_p": False,
-                    "calc_lam_x": False,
-                    "calc_f": False,
-                    "calc_g": False,
-                },
-            )
+            else:
+                evaluation = loaded["nmpc_eval"]
+                solver = ca.nlpsol(
+                    "nmpc_sqp",
+                    "sqpmethod",
+                    loaded["nmpc_fg"],
+                    {
+                        "jac_fg": loaded["nmpc_jac_fg"],
+                        "hess_lag": loaded["nmpc_hess_lag"],
+                        "qpsol": "daqp",
+                        "qpsol_options": {"error_on_fail": False},
+                        "max_iter": int(options["max_iter"]),
+                        "tol_du": float(options["tol"]),
+                        "tol_pr": float(options["tol"]),
+                        "print_header": False,
+                        "print_iteration": False,
+                        "print_status": False,
+                        "print_time": False,
+                        "error_on_fail": False,
+                        "no_nlp_grad": True,
+                        "calc_lam_p": False,
+                        "calc_lam_x": False,
+                        "calc_f": False,
+                        "calc_g": False,
+                    },
+                )
         else:
             sym = _symbolic(structure, with_hessian=False)
             evaluation = _functions(sym, structure.u_max, native=True)["nmpc_eval"]
@@ -616,8 +616,10 @@ class NmpcSolver:
                     **(solver_options or {}),
                 },
             )
-        self._solver_call = _InPlace(solver, [self._w0, self._p, self._lbx, self._ubx], [self._x])
-        self._evaluate = _InPlace(evaluation, [self._x, self._p], [self._out])
+        if self._native is None:  # a CasADi nlpsol
+            inputs = [self._w0, self._p, self._lbx, self._ubx]
+            self._solver_call = _InPlace(solver, inputs, [self._x])
+            self._evaluate = _InPlace(evaluation, [self._x, self._p], [self._out])
         if method == "sqp":
             self._warm_up()
 

@@ -216,9 +216,6 @@ static void cholesky_solve(const double* l, int n, double* b) {
   }
 }
 
-/* The box QP: minimise g'd + d'Hd/2 over lo <= d <= hi (lo <= 0 <= hi), from d = 0. at[i]:
- * -1 or +1 if i starts in the working set at its lower or upper bound (where that bound is 0),
- * 0 if free; on return the final working set. Returns 0, or ST_NOT_POSITIVE, ST_QP_LIMIT. */
 /* The QP's model g'd + d'Hd/2. */
 static double model_value(const double* h, const double* g, const double* d) {
   double value = 0.0;
@@ -231,6 +228,9 @@ static double model_value(const double* h, const double* g, const double* d) {
   return value;
 }
 
+/* The box QP: minimise g'd + d'Hd/2 over lo <= d <= hi (lo <= 0 <= hi), from d = 0. at[i]:
+ * -1 or +1 if i starts in the working set at its lower or upper bound (where that bound is 0),
+ * 0 if free; on return the final working set. Returns 0, or ST_NOT_POSITIVE, ST_QP_LIMIT. */
 static int box_qp(const double* h, const double* g, const double* lo, const double* hi,
                   double* d, int* at, double* hff, double* target) {
   int free_set[TIVA_NW];
@@ -321,7 +321,7 @@ static int box_qp(const double* h, const double* g, const double* lo, const doub
 }
 
 /* Minimise the NMPC cost from the warm start x0 (clipped to [lb, ub]) for the parameters p.
- * x: the result (feasible). info: [iterations, function evaluations]. Returns the status. */
+ * x: the result (feasible). info: [iterations]. Returns the status. */
 int tiva_nmpc_solve(const double* x0, const double* p, const double* lb, const double* ub,
                     const double* r_weight, double regularisation, double tol, int max_iter,
                     double* x, double* info, double* work, long long work_doubles) {
@@ -336,14 +336,14 @@ int tiva_nmpc_solve(const double* x0, const double* p, const double* lb, const d
   double* trial = grad + TIVA_NW;
   double* dir = trial + TIVA_NW;
   double* target = dir + TIVA_NW;
-  double* hd = target + TIVA_NW;
-  casadi_int* iw = (casadi_int*)(hd + TIVA_NW);
+  double* hi = target + TIVA_NW;
+  casadi_int* iw = (casadi_int*)(hi + TIVA_NW);
   double* cw = (double*)(iw + n_iw);
   int at[TIVA_NW];
   const double* arg[MAX_ARGS] = {x, p};
   double* res[MAX_ARGS] = {impulse};
   double f, f_trial;
-  int evaluations = 0, iter = 0, status = ST_MAX_ITER;
+  int iter = 0, status = ST_MAX_ITER;
 
   for (int i = 0; i < TIVA_NW; ++i) x[i] = clip(x0[i], lb[i], ub[i]);
   nmpc_impulse(arg + 1, res, iw, cw, 0);
@@ -351,7 +351,6 @@ int tiva_nmpc_solve(const double* x0, const double* p, const double* lb, const d
   res[1] = grad;
   res[2] = weight;
   nmpc_fgw(arg, res, iw, cw, 0);
-  ++evaluations;
 
   for (;;) {
     if (!(all_finite(grad, TIVA_NW) && all_finite(&f, 1) && all_finite(impulse, 2 * TIVA_N))) {
@@ -372,8 +371,7 @@ int tiva_nmpc_solve(const double* x0, const double* p, const double* lb, const d
       break;
     }
     ++iter;
-    double* lo = trial; /* the QP's bounds on d, scratch until the line search */
-    double* hi = hd;
+    double* lo = trial; /* the QP's lower bounds on d, scratch until the line search */
     for (int i = 0; i < TIVA_NW; ++i) {
       lo[i] = lb[i] - x[i];
       hi[i] = ub[i] - x[i];
@@ -397,8 +395,7 @@ int tiva_nmpc_solve(const double* x0, const double* p, const double* lb, const d
       res[1] = 0;
       res[2] = 0;
       nmpc_f(arg, res, iw, cw, 0);
-      ++evaluations;
-      if (f_trial <= f + ARMIJO * t * slope + ROUNDING * fabs(f)) {
+          if (f_trial <= f + ARMIJO * t * slope + ROUNDING * fabs(f)) {
         accepted = 1;
         break;
       }
@@ -414,9 +411,7 @@ int tiva_nmpc_solve(const double* x0, const double* p, const double* lb, const d
     res[1] = grad;
     res[2] = weight;
     nmpc_fgw(arg, res, iw, cw, 0);
-    ++evaluations;
-  }
+    }
   info[0] = (double)iter;
-  info[1] = (double)evaluations;
   return status;
 }
